@@ -1,0 +1,63 @@
+# btrl — set-up, tests, benchmarks. `make install && make test` is all a fresh machine needs.
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+TORCH_VERSION ?= 2.13.0
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: install system-deps test test-fast lint train preview bench bench-env bench-model bench-update learn-check clean
+
+install: system-deps $(VENV)/.installed
+
+# Debian's EGL + Mesa so MuJoCo renders headless (software on CPU machines, the GPU where there is one).
+system-deps:
+	@if ! ldconfig -p | grep -q libEGL.so.1 || ! ldconfig -p | grep -q libOpenGL.so.0 || \
+	    ! ls /usr/lib/*/dri/swrast_dri.so >/dev/null 2>&1; then \
+	  echo "installing EGL/Mesa (libegl1 libopengl0 libgl1-mesa-dri)"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq --no-install-recommends libegl1 libopengl0 libgl1-mesa-dri; \
+	fi
+
+# torch first, pinned to the local CPU build, so the package's range is already met and pip fetches no CUDA wheel.
+$(VENV)/.installed: setup.cfg pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	@if ! $(PY) -c "import torch" 2>/dev/null; then \
+	  if command -v nvidia-smi >/dev/null 2>&1; then $(PIP) install -q torch; \
+	  else $(PIP) install -q torch==$(TORCH_VERSION); fi; fi
+	$(PIP) install -q -e ".[dev,notebooks,cluster]"
+	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
+	touch $@
+
+test:
+	$(PY) -m pytest -q tests
+
+test-fast:
+	$(PY) -m pytest -q tests -m "not slow"
+
+lint:
+	$(PY) -m ruff check src tests benchmarks
+
+# The README's main job: BTRL on natural-background cheetah_run with the built-in footage.
+train:
+	$(VENV)/bin/btrl-train $(ARGS)
+
+preview:
+	$(VENV)/bin/btrl-preview --out figures/observations.png
+
+bench: 
+	$(PY) benchmarks/bench_all.py
+
+bench-env:
+	$(PY) benchmarks/bench_env.py
+
+bench-model:
+	$(PY) benchmarks/bench_model.py
+
+learn-check:
+	$(PY) benchmarks/learn_check.py
+
+clean:
+	rm -rf runs multirun outputs .pytest_cache

@@ -1,0 +1,61 @@
+"""Shared by the benchmark scripts: timing with repeats, a printed table, rows merged into results.json."""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from pathlib import Path
+from typing import Callable
+
+RESULTS = Path(__file__).resolve().parent / "results.json"
+
+
+def time_repeats(fn: Callable[[], object], repeats: int, warmup: int = 1) -> list[float]:
+    """Seconds per call of `fn` for each of `repeats` timed calls, after `warmup` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def row(name: str, samples: list[float], unit: str, baseline: str | None = None,
+        baseline_samples: list[float] | None = None, higher_is_better: bool = False) -> dict:
+    """One results row: median of `samples`, and its ratio to the median of `baseline_samples`.
+
+    The ratio is always value / baseline, so for times < 1 means faster and for rates > 1 means faster.
+    min/max are kept so a reader can see the spread over repeats.
+    """
+    median = statistics.median(samples)
+    out = {"name": name, "median": median, "min": min(samples), "max": max(samples), "unit": unit,
+           "baseline": baseline, "ratio": None, "higher_is_better": higher_is_better, "n": len(samples)}
+    if baseline_samples:
+        out["ratio"] = median / statistics.median(baseline_samples)
+        # Ratio spread from pairing each repeat with the baseline median: what the reader needs to judge noise.
+        base = statistics.median(baseline_samples)
+        out["ratio_min"] = min(samples) / base
+        out["ratio_max"] = max(samples) / base
+    return out
+
+
+def print_table(rows: list[dict]) -> None:
+    """Print rows as an aligned text table."""
+    print(f"{'name':34s} {'median':>12s} {'min':>10s} {'max':>10s} {'unit':>10s} {'ratio':>7s}  baseline")
+    for r in rows:
+        ratio = "" if r["ratio"] is None else f"{r['ratio']:.3f}"
+        print(f"{r['name']:34s} {r['median']:12.4g} {r['min']:10.4g} {r['max']:10.4g} {r['unit']:>10s} "
+              f"{ratio:>7s}  {r['baseline'] or ''}")
+
+
+def save_rows(rows: list[dict], path: Path = RESULTS) -> None:
+    """Merge rows into results.json by name (newer rows replace older ones of the same name)."""
+    existing = json.loads(path.read_text()) if path.exists() else []
+    names = {r["name"] for r in rows}
+    merged = [r for r in existing if r["name"] not in names] + rows
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(merged, indent=2) + "\n")
+    tmp.replace(path)
