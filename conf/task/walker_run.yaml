@@ -1,0 +1,1 @@
+name: walker_run
