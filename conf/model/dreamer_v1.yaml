@@ -1,0 +1,13 @@
+# Dreamer v1 sizes (Hafner et al. 2020). obs_shape, action_dim and objective are passed at run time.
+_target_: btrl.world_model.WorldModel
+_partial_: true
+cnn_depth: 32
+deter: 200
+stoch: 30
+hidden: 200
+reward_units: 400
+reward_layers: 2
+min_std: 0.1
+free_nats: 3.0
+kl_scale: 1.0
+reward_scale: 1.0

@@ -1,0 +1,10 @@
+# Smoke tests only (an update takes milliseconds); learns nothing useful.
+defaults:
+  - dreamer_v1
+  - _self_
+cnn_depth: 4
+deter: 16
+stoch: 8
+hidden: 16
+reward_units: 16
+reward_layers: 1

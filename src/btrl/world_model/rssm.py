@@ -1,0 +1,200 @@
+"""Dreamer v1 recurrent state-space model: a GRU deterministic path and a Gaussian stochastic state."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from btrl.errors import ConfigError
+
+
+@dataclass
+class RSSMState:
+    """Latent state; all tensors share their leading dims (e.g. (B,), (B, T) or (H+1, N))."""
+
+    mean: Tensor  # (..., S)
+    std: Tensor  # (..., S)
+    stoch: Tensor  # (..., S)
+    deter: Tensor  # (..., D)
+
+    def _map(self, fn: Callable[[Tensor], Tensor]) -> RSSMState:
+        return RSSMState(*(fn(getattr(self, f.name)) for f in fields(self)))
+
+    @property
+    def shape(self) -> torch.Size:
+        """Leading (batch) dims."""
+        return self.deter.shape[:-1]
+
+    @property
+    def feat(self) -> Tensor:
+        """deter ⊕ stoch, (..., D + S): what every head reads."""
+        return torch.cat([self.deter, self.stoch], -1)
+
+    def detach(self) -> RSSMState:
+        """The same state without gradient history."""
+        return self._map(Tensor.detach)
+
+    def reshape(self, *shape: int) -> RSSMState:
+        """Reshape the leading dims (the feature dim is kept)."""
+        return self._map(lambda x: x.reshape(*shape, x.shape[-1]))
+
+    def flatten(self) -> RSSMState:
+        """Merge all leading dims into one: (..., X) -> (N, X)."""
+        return self.reshape(-1)
+
+    def __getitem__(self, index: int | slice | tuple) -> RSSMState:
+        """Index the leading dims of every field, e.g. state[:, t]."""
+        return self._map(lambda x: x[index])
+
+    @staticmethod
+    def stack(states: Sequence[RSSMState], dim: int = 0) -> RSSMState:
+        """Stack states along a new leading dim (dim counts leading dims only, so must be >= 0)."""
+        assert dim >= 0, "negative dims would address the feature dim"
+        return RSSMState(*(torch.stack([getattr(s, f.name) for s in states], dim) for f in fields(RSSMState)))
+
+    def entropy(self) -> Tensor:
+        """Entropy of the Gaussian, summed over the stochastic dims: (...,)."""
+        return (0.5 * math.log(2 * math.pi * math.e) + self.std.log()).sum(-1)
+
+
+def gaussian_kl(post: RSSMState, prior: RSSMState) -> Tensor:
+    """KL(post || prior) of diagonal Gaussians, summed over the stochastic dims: (...,)."""
+    var_ratio = (post.std / prior.std).pow(2)
+    mahalanobis = ((post.mean - prior.mean) / prior.std).pow(2)
+    return 0.5 * (var_ratio + mahalanobis - 1 - var_ratio.log()).sum(-1)
+
+
+class RSSM(nn.Module):
+    """Dreamer v1 RSSM: img_step is the prior p(s_t | s_{t-1}, a_{t-1}), obs_step adds o_t for the posterior."""
+
+    def __init__(self, action_dim: int, embed_dim: int, deter: int = 200, stoch: int = 30,
+                 hidden: int = 200, min_std: float = 0.1) -> None:
+        super().__init__()
+        for name, value in {"action_dim": action_dim, "embed_dim": embed_dim, "deter": deter, "stoch": stoch,
+                                "hidden": hidden}.items():
+            if value <= 0:
+                raise ConfigError(f"RSSM {name} must be positive, got {value}")
+        if min_std < 0:
+            raise ConfigError(f"RSSM min_std must be >= 0, got {min_std}")
+        self.action_dim, self.embed_dim = action_dim, embed_dim
+        self.deter_dim, self.stoch_dim, self.min_std = deter, stoch, min_std
+        self.feat_dim = deter + stoch
+        # Inputs are concatenations ([stoch, action], [deter, embed]) as in Dreamer v1; observe() applies the
+        # action and embed columns of these weights to the whole sequence at once instead of per step.
+        self.img_in = nn.Linear(stoch + action_dim, hidden)
+        self.cell = nn.GRUCell(hidden, deter)
+        self.img_out = nn.Linear(deter, hidden)
+        self.prior_head = nn.Linear(hidden, 2 * stoch)
+        self.obs_in = nn.Linear(deter + embed_dim, hidden)
+        self.post_head = nn.Linear(hidden, 2 * stoch)
+
+    def initial(self, batch_size: int, device: torch.device | None = None,
+                dtype: torch.dtype | None = None) -> RSSMState:
+        """All-zero state with leading dim (batch_size,)."""
+        device = device if device is not None else self.cell.weight_hh.device
+        dtype = dtype if dtype is not None else self.cell.weight_hh.dtype
+        def zeros(dim: int) -> Tensor:
+            return torch.zeros(batch_size, dim, device=device, dtype=dtype)
+        return RSSMState(zeros(self.stoch_dim), zeros(self.stoch_dim), zeros(self.stoch_dim), zeros(self.deter_dim))
+
+    def get_feat(self, state: RSSMState) -> Tensor:
+        """Features deter ⊕ stoch, (..., F)."""
+        return state.feat
+
+    def _gaussian(self, stats: Tensor, deter: Tensor) -> RSSMState:
+        mean, std = stats.chunk(2, -1)
+        std = F.softplus(std) + self.min_std
+        return RSSMState(mean, std, mean + std * torch.randn_like(std), deter)
+
+    def _img_step(self, prev: RSSMState, action_proj: Tensor) -> RSSMState:
+        """Prior from prev and the already projected action W_a a (..., hidden)."""
+        w_stoch = self.img_in.weight[:, :self.stoch_dim]
+        x = F.elu(F.linear(prev.stoch, w_stoch, self.img_in.bias) + action_proj)  # (N, hidden)
+        deter = self.cell(x, prev.deter)  # (N, D)
+        return self._gaussian(self.prior_head(F.elu(self.img_out(deter))), deter)
+
+    def _obs_step(self, prev: RSSMState, action_proj: Tensor, embed_proj: Tensor,
+                  keep: Tensor | None) -> tuple[RSSMState, RSSMState]:
+        """(post, prior) from projected action and embed; keep (N, 1) is 0 where an episode starts."""
+        if keep is not None:
+            prev = prev._map(lambda x: x * keep)
+        prior = self._img_step(prev, action_proj)
+        w_deter = self.obs_in.weight[:, :self.deter_dim]
+        x = F.elu(F.linear(prior.deter, w_deter, self.obs_in.bias) + embed_proj)  # (N, hidden)
+        return self._gaussian(self.post_head(x), prior.deter), prior
+
+    def _project_action(self, action: Tensor) -> Tensor:
+        return F.linear(action, self.img_in.weight[:, self.stoch_dim:])
+
+    def _project_embed(self, embed: Tensor) -> Tensor:
+        return F.linear(embed, self.obs_in.weight[:, self.deter_dim:])
+
+    def img_step(self, prev: RSSMState, prev_action: Tensor) -> RSSMState:
+        """One prior step: (N, ...) state and (N, A) action -> (N, ...) prior state."""
+        assert prev_action.shape[-1] == self.action_dim, prev_action.shape
+        return self._img_step(prev, self._project_action(prev_action))
+
+    def obs_step(self, prev: RSSMState, prev_action: Tensor, embed: Tensor,
+                 is_first: Tensor | None = None) -> tuple[RSSMState, RSSMState]:
+        """One filtering step -> (post, prior); where is_first, prev state and action are zeroed first."""
+        assert embed.shape[-1] == self.embed_dim, embed.shape
+        assert prev_action.shape[-1] == self.action_dim, prev_action.shape
+        keep = None
+        if is_first is not None:
+            keep = (~is_first.bool()).unsqueeze(-1).to(embed.dtype)  # (N, 1)
+            prev_action = prev_action * keep
+        return self._obs_step(prev, self._project_action(prev_action), self._project_embed(embed), keep)
+
+    def observe(self, embed: Tensor, action: Tensor, is_first: Tensor,
+                state: RSSMState | None = None) -> tuple[RSSMState, RSSMState]:
+        """Filter a sequence: embed (B, T, E), action (B, T, A), is_first (B, T) -> (post, prior), (B, T, ...)."""
+        B, T = embed.shape[:2]
+        assert embed.shape == (B, T, self.embed_dim), embed.shape
+        assert action.shape == (B, T, self.action_dim), action.shape
+        assert is_first.shape == (B, T), is_first.shape
+        keep = (~is_first.bool()).unsqueeze(-1).to(embed.dtype)  # (B, T, 1)
+        # The action and embed parts of the input layers do not depend on the recurrence: one matmul each.
+        action_proj = self._project_action(action * keep)  # (B, T, hidden)
+        embed_proj = self._project_embed(embed)  # (B, T, hidden)
+        state = state if state is not None else self.initial(B, embed.device, embed.dtype)
+        posts, priors = [], []
+        for t in range(T):
+            post, prior = self._obs_step(state, action_proj[:, t], embed_proj[:, t], keep[:, t])
+            posts.append(post)
+            priors.append(prior)
+            state = post
+        return RSSMState.stack(posts, 1), RSSMState.stack(priors, 1)
+
+    def imagine(self, policy: Callable[[Tensor], Tensor], start: RSSMState,
+                horizon: int) -> tuple[RSSMState, Tensor]:
+        """Roll the prior forward with policy(feat (N, F)) -> action (N, A).
+
+        Returns states (H+1, N, ...) with index 0 = start, and actions (H, N, A). Gradients flow through the
+        dynamics and the policy's samples; detach `start` (and freeze this module) as the caller needs.
+        """
+        assert len(start.shape) == 1, f"start must have one leading dim (N,), got {tuple(start.shape)}"
+        if horizon < 0:
+            raise ConfigError(f"imagination horizon must be >= 0, got {horizon}")
+        states, actions = [start], []
+        state = start
+        for _ in range(horizon):
+            action = policy(state.feat)  # (N, A)
+            assert action.shape == (start.shape[0], self.action_dim), action.shape
+            state = self.img_step(state, action)
+            states.append(state)
+            actions.append(action)
+        if actions:
+            action_seq = torch.stack(actions, 0)  # (H, N, A)
+        else:
+            action_seq = start.deter.new_zeros(0, start.shape[0], self.action_dim)
+        return RSSMState.stack(states, 0), action_seq
+
+    def kl_loss(self, post: RSSMState, prior: RSSMState, free_nats: float) -> tuple[Tensor, Tensor]:
+        """(max(mean KL, free_nats), mean KL) as Dreamer v1: the clamp is on the batch mean, not per step."""
+        kl = gaussian_kl(post, prior).mean()
+        return kl.clamp(min=free_nats), kl
