@@ -1,0 +1,13 @@
+# Dreamer v1 actor-critic learned in imagination.
+_target_: btrl.behavior.ActorCritic
+_partial_: true  # feat_dim and action_dim come from the world model at run time
+horizon: 15
+gamma: 0.99
+lambda_: 0.95
+actor_units: 400
+actor_layers: 4
+critic_units: 400
+critic_layers: 3
+init_std: 5.0
+min_std: 1.0e-4
+mean_scale: 5.0

@@ -1,0 +1,14 @@
+# Everything outside the core loop. Set one to null to drop it (`callbacks.log_video=null`).
+evaluate:
+  _target_: btrl.callbacks.Evaluate
+  every: 10000         # env steps
+  episodes: 5
+checkpoint:
+  _target_: btrl.callbacks.Checkpoint
+  every: 10000         # env steps
+log_video:
+  _target_: btrl.callbacks.LogVideo
+  every: 50000         # env steps; eval episode and (Dreamer) open-loop prediction
+  fps: 20
+progress:
+  _target_: btrl.callbacks.ProgressBar

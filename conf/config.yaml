@@ -1,0 +1,42 @@
+# btrl — the main job: BTRL on natural-background cheetah_run with the built-in footage.
+# Every part is a group; `btrl-train objective=dreamer task=walker_run seed=1` swaps them.
+defaults:
+  - env: dmc
+  - task: cheetah_run
+  - background: builtin
+  - model: dreamer_v1
+  - objective: btrl
+  - behavior: dreamer_v1
+  - trainer: default
+  - callbacks: default
+  - _self_
+  - optional experiment: null
+
+seed: 0
+# auto: CUDA when present, else CPU.
+device: auto
+# A run directory to continue (`btrl-train resume=runs/2026-01-01/12-00-00`).
+resume: null
+
+agent:
+  _target_: btrl.agent.Agent
+  _partial_: true  # world_model and behavior are built at run time
+  model_lr: 6.0e-4
+  actor_lr: 8.0e-5
+  critic_lr: 8.0e-5
+  adam_eps: 1.0e-7  # the Keras default Dreamer used
+  grad_clip: 100.0
+  expl_noise: 0.3
+
+replay:
+  capacity_frames: 1000000
+
+hydra:
+  job:
+    chdir: false
+  output_subdir: ${btrl_output_subdir:${resume}}
+  run:
+    dir: ${btrl_run_dir:${resume},runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${hydra.runtime.choices.objective}_${task.name}_s${seed}}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}

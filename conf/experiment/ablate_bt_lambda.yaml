@@ -1,0 +1,15 @@
+# @package _global_
+# Figure 5.4: λ, the weight of the off-diagonal Barlow Twins term (the report's optimum: 0.01).
+defaults:
+  - override /objective: btrl
+  - override /task: cheetah_run
+  - override /background: builtin
+
+trainer:
+  steps: 500000
+
+hydra:
+  sweeper:
+    params:
+      objective.lambd: 1e-3,1e-2,1e-1,1
+      seed: 0,1,2

@@ -1,0 +1,28 @@
+# @package _global_
+# A small model that learns on two CPU cores in under an hour (`make learn-check` uses it on cartpole_swingup).
+defaults:
+  - override /model: small
+
+behavior:
+  actor_units: 128
+  actor_layers: 3
+  critic_units: 128
+  critic_layers: 2
+trainer:
+  steps: 100000
+  prefill: 5000
+  train_every: 1000
+  train_ratio: 0.05
+  batch_size: 16
+  batch_length: 32
+  log_every: 50
+callbacks:
+  evaluate:
+    every: 10000
+    episodes: 2
+  checkpoint:
+    every: 10000
+  log_video:
+    every: 50000
+replay:
+  capacity_frames: 200000

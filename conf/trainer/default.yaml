@@ -1,0 +1,11 @@
+# Schedules count environment frames (action repeat included), as the papers do.
+_target_: btrl.trainer.Trainer
+steps: 500000
+prefill: 5000
+train_every: 1000      # env steps between bursts of updates
+train_ratio: 0.1       # updates per env step: 100 updates per 1000 env steps
+batch_size: 50
+batch_length: 50
+log_every: 100         # updates
+precision: "32"        # or bf16 (autocast)
+max_nonfinite: 10      # consecutive skipped updates before the run stops

@@ -1,0 +1,79 @@
+"""The agent: a world model (with its representation objective) plus a behaviour learner.
+
+Lightning-style: the agent says which optimizers it wants and computes losses; the Trainer does
+backward, clipping and optimizer steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from btrl.behavior import ActorCritic
+from btrl.errors import ConfigError
+
+
+@dataclass
+class OptimizerSpec:
+    """One optimizer, the parameters it owns and their gradient-norm clip."""
+
+    optimizer: torch.optim.Optimizer
+    params: list[nn.Parameter]
+    clip: float
+
+
+class Agent(nn.Module):
+    """World model + actor-critic; `training_step` returns one loss per optimizer."""
+
+    def __init__(self, world_model: nn.Module, behavior: ActorCritic, model_lr: float = 6e-4,
+                 actor_lr: float = 8e-5, critic_lr: float = 8e-5, adam_eps: float = 1e-7,
+                 grad_clip: float = 100.0, expl_noise: float = 0.3):
+        super().__init__()
+        for name, value in {"agent.model_lr": model_lr, "agent.actor_lr": actor_lr,
+                            "agent.critic_lr": critic_lr, "agent.grad_clip": grad_clip}.items():
+            if not value > 0:
+                raise ConfigError(f"{name} must be positive, got {value}")
+        if expl_noise < 0:
+            raise ConfigError(f"agent.expl_noise must be >= 0, got {expl_noise}")
+        self.world_model = world_model
+        self.behavior = behavior
+        self.lrs = {"model": model_lr, "actor": actor_lr, "critic": critic_lr}
+        self.adam_eps, self.grad_clip, self.expl_noise = adam_eps, grad_clip, expl_noise
+
+    def configure_optimizers(self) -> dict[str, OptimizerSpec]:
+        """Adam for the world model (objective networks included), the actor and the critic."""
+        groups = {"model": self.world_model, "actor": self.behavior.actor, "critic": self.behavior.critic}
+        specs = {}
+        for name, module in groups.items():
+            params = list(module.parameters())
+            specs[name] = OptimizerSpec(torch.optim.Adam(params, lr=self.lrs[name], eps=self.adam_eps),
+                                        params, self.grad_clip)
+        return specs
+
+    def training_step(self, batch: dict[str, Tensor], diagnostics: bool = False
+                      ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Losses keyed like `configure_optimizers()`, and detached metrics."""
+        model_loss, metrics, post = self.world_model.loss(batch, diagnostics=diagnostics)
+        actor_loss, critic_loss, behavior_metrics = self.behavior.loss(self.world_model, post)
+        metrics.update(behavior_metrics)
+        metrics["loss/actor"] = actor_loss.detach()
+        metrics["loss/critic"] = critic_loss.detach()
+        return {"model": model_loss, "actor": actor_loss, "critic": critic_loss}, metrics
+
+    def initial_state(self, batch_size: int, device: torch.device) -> tuple:
+        """Recurrent state of the policy before an episode's first observation."""
+        rssm = self.world_model.rssm
+        action_dim = self.behavior.actor.net[-1].out_features // 2
+        return rssm.initial(batch_size, device=device), torch.zeros(batch_size, action_dim, device=device)
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, state: tuple, explore: bool) -> tuple[Tensor, tuple]:
+        """Action for uint8 obs (N, H, W, 3) given the previous (latent, action); returns the new state."""
+        latent, prev_action = state
+        embed = self.world_model.encoder(self.world_model.preprocess(obs))  # (N, E)
+        latent, _ = self.world_model.rssm.obs_step(latent, prev_action, embed)
+        feat = self.world_model.rssm.get_feat(latent)
+        action = self.behavior.act(feat, explore=explore, noise=self.expl_noise)  # (N, A)
+        return action, (latent, action)

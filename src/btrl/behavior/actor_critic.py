@@ -1,0 +1,151 @@
+"""Dreamer v1 actor-critic, learned from rollouts imagined by the world model.
+
+The actor is trained by backpropagating λ-returns through the (frozen) learned dynamics; the critic
+regresses the detached λ-returns. Gradients of either loss reach only its own network: the world model
+and the critic are frozen while the actor's rollout is built, which is the mistake several ports make.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Iterator
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.distributions import Independent, Normal, TanhTransform, TransformedDistribution
+
+from btrl.errors import ConfigError
+
+
+def lambda_return(reward: Tensor, value: Tensor, discount: Tensor, bootstrap: Tensor,
+                  lambda_: float) -> Tensor:
+    """λ-returns G_t = r_t + γ_t ((1 − λ) v_t + λ G_{t+1}), with G_H = bootstrap.
+
+    reward, value, discount: (H, N), where index t describes the transition *into* state t+1:
+    reward[t] = r(s_{t+1}), value[t] = v(s_{t+1}), discount[t] = γ. bootstrap: (N,), usually v(s_H).
+    Returns (H, N): the target for the state each step starts from.
+    """
+    assert reward.shape == value.shape == discount.shape, (reward.shape, value.shape, discount.shape)
+    assert bootstrap.shape == reward.shape[1:], (bootstrap.shape, reward.shape)
+    # The (1 − λ) part does not depend on later returns, so compute it for all steps at once.
+    inputs = reward + discount * (1.0 - lambda_) * value
+    returns = []
+    last = bootstrap
+    for t in reversed(range(reward.shape[0])):
+        last = inputs[t] + discount[t] * lambda_ * last
+        returns.append(last)
+    return torch.stack(returns[::-1])
+
+
+@contextlib.contextmanager
+def frozen(*modules: nn.Module) -> Iterator[None]:
+    """Temporarily stop gradients into the parameters of `modules` (inputs still get gradients)."""
+    params = [p for m in modules for p in m.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
+def mlp(in_dim: int, out_dim: int, units: int, layers: int) -> nn.Sequential:
+    """`layers` ELU hidden layers of `units`, then a linear output."""
+    blocks: list[nn.Module] = []
+    for i in range(layers):
+        blocks += [nn.Linear(in_dim if i == 0 else units, units), nn.ELU()]
+    blocks.append(nn.Linear(units if layers else in_dim, out_dim))
+    return nn.Sequential(*blocks)
+
+
+class Actor(nn.Module):
+    """Tanh-transformed Normal policy over [-1, 1]^A (Dreamer v1)."""
+
+    def __init__(self, feat_dim: int, action_dim: int, units: int = 400, layers: int = 4,
+                 init_std: float = 5.0, min_std: float = 1e-4, mean_scale: float = 5.0):
+        super().__init__()
+        self.net = mlp(feat_dim, 2 * action_dim, units, layers)
+        # softplus(raw + shift) = init_std at raw = 0, so the policy starts broad.
+        self.std_shift = math.log(math.expm1(init_std))
+        self.min_std = min_std
+        self.mean_scale = mean_scale
+
+    def forward(self, feat: Tensor) -> Independent:
+        """Action distribution for feat (..., F); samples are (..., A)."""
+        mean, raw_std = self.net(feat).chunk(2, dim=-1)
+        # Bounded mean keeps tanh out of saturation early in training.
+        mean = self.mean_scale * torch.tanh(mean / self.mean_scale)
+        std = F.softplus(raw_std + self.std_shift) + self.min_std
+        dist = TransformedDistribution(Normal(mean, std), [TanhTransform(cache_size=1)])
+        return Independent(dist, 1)
+
+    def mode(self, feat: Tensor) -> Tensor:
+        """The deterministic action used for evaluation: tanh of the Normal's mean."""
+        mean, _ = self.net(feat).chunk(2, dim=-1)
+        return torch.tanh(self.mean_scale * torch.tanh(mean / self.mean_scale))
+
+
+class Critic(nn.Module):
+    """State-value MLP v(s) on the world model's feature."""
+
+    def __init__(self, feat_dim: int, units: int = 400, layers: int = 3):
+        super().__init__()
+        self.net = mlp(feat_dim, 1, units, layers)
+
+    def forward(self, feat: Tensor) -> Tensor:
+        """Value of feat (..., F) -> (...)."""
+        return self.net(feat).squeeze(-1)
+
+
+class ActorCritic(nn.Module):
+    """Learns behaviour from imagined rollouts of `horizon` steps from every posterior state."""
+
+    def __init__(self, feat_dim: int, action_dim: int, horizon: int = 15, gamma: float = 0.99,
+                 lambda_: float = 0.95, actor_units: int = 400, actor_layers: int = 4,
+                 critic_units: int = 400, critic_layers: int = 3, init_std: float = 5.0,
+                 min_std: float = 1e-4, mean_scale: float = 5.0):
+        super().__init__()
+        if horizon < 1:
+            raise ConfigError(f"behavior.horizon must be a positive integer, got {horizon}")
+        if not 0.0 <= gamma <= 1.0 or not 0.0 <= lambda_ <= 1.0:
+            raise ConfigError(f"behavior.gamma and behavior.lambda_ must lie in [0, 1], got {gamma}, {lambda_}")
+        self.horizon, self.gamma, self.lambda_ = horizon, gamma, lambda_
+        self.actor = Actor(feat_dim, action_dim, actor_units, actor_layers, init_std, min_std, mean_scale)
+        self.critic = Critic(feat_dim, critic_units, critic_layers)
+
+    def loss(self, world_model: nn.Module, start: "RSSMState") -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """Actor and critic losses from rollouts that start at `start` (any leading dims, detached here)."""
+        start = start.detach().reshape(-1)  # (N, ...) with N = B·T
+        with frozen(world_model, self.critic):
+            # Actions are reparameterised samples, so the return's gradient reaches the actor through the
+            # frozen dynamics, reward head and critic.
+            states, _ = world_model.rssm.imagine(lambda f: self.actor(f).rsample(), start, self.horizon)
+            feat = world_model.rssm.get_feat(states)  # (H+1, N, F)
+            reward = world_model.reward(feat[1:])  # (H, N)
+            value = self.critic(feat[1:])  # (H, N)
+        discount = torch.full_like(reward, self.gamma)
+        returns = lambda_return(reward, value, discount, value[-1], self.lambda_)  # (H, N)
+        # Later steps of a rollout count less, as they would in the real discounted return.
+        weight = torch.cumprod(torch.cat([torch.ones_like(discount[:1]), discount[:-1]]), 0).detach()
+        actor_loss = -(weight * returns).mean()
+        value_pred = self.critic(feat[:-1].detach())  # (H, N): v(s_t) for the state each return starts from
+        critic_loss = 0.5 * (weight * (value_pred - returns.detach()) ** 2).mean()
+        metrics = {
+            "actor/imagined_return": returns.detach().mean(),
+            "actor/imagined_reward": reward.detach().mean(),
+            "critic/value": value_pred.detach().mean(),
+        }
+        return actor_loss, critic_loss, metrics
+
+    @torch.no_grad()
+    def act(self, feat: Tensor, explore: bool, noise: float) -> Tensor:
+        """Action for feat (N, F): a sample plus Gaussian exploration noise, or the mode when evaluating."""
+        if not explore:
+            return self.actor.mode(feat)
+        action = self.actor(feat).sample()
+        if noise > 0:
+            action = action + noise * torch.randn_like(action)
+        return action.clamp(-1.0, 1.0)

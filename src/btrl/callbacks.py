@@ -1,0 +1,172 @@
+"""Callbacks: what happens around the core loop (evaluation, checkpoints, videos, progress, fault injection).
+
+Hooks a callback may define, each called with the Trainer first:
+on_fit_start, on_env_step, on_episode_end, on_before_backward(losses), on_log(metrics), on_fit_end.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from btrl.errors import ConfigError
+
+CHECKPOINT_NAME = "latest.pt"
+
+
+def _positive(name: str, value: Any) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+        raise ConfigError(f"callbacks.{name} must be a positive integer, got {value!r}")
+    return value
+
+
+def crossed(trainer: Any, every: int) -> bool:
+    """True on the env step that reaches a multiple of `every` (steps advance by the action repeat)."""
+    return trainer.env_step % every < trainer.action_repeat
+
+
+class Evaluate:
+    """Every `every` env steps (and at the end), `episodes` episodes on the eval videos with the actor's mode."""
+
+    def __init__(self, every: int = 10_000, episodes: int = 5):
+        self.every, self.episodes = _positive("evaluate.every", every), _positive("evaluate.episodes", episodes)
+        self.last_step: int | None = None
+
+    def _run(self, trainer: Any) -> None:
+        # The first episode's frames are kept (a few MB) for LogVideo to show.
+        trainer.evaluate(self.episodes, record=True)
+        self.last_step = trainer.env_step
+
+    def on_env_step(self, trainer: Any) -> None:
+        if crossed(trainer, self.every) and trainer.env_step >= trainer.prefill:
+            self._run(trainer)
+
+    def on_fit_end(self, trainer: Any) -> None:
+        if self.last_step != trainer.env_step and trainer.update_step > 0 and not trainer.crashed:
+            self._run(trainer)
+
+
+class Checkpoint:
+    """Every `every` env steps and at the end: models, optimizers, counters, RNG states, written atomically."""
+
+    def __init__(self, every: int = 10_000):
+        self.every = _positive("checkpoint.every", every)
+
+    @staticmethod
+    def path(run_dir: str | Path) -> Path:
+        return Path(run_dir) / "checkpoints" / CHECKPOINT_NAME
+
+    def save(self, trainer: Any) -> Path:
+        from btrl.utils.io import atomic_write_bytes
+        import io
+
+        buffer = io.BytesIO()
+        torch.save(trainer.state_dict(), buffer)
+        path = self.path(trainer.run_dir)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, buffer.getvalue())
+        trainer.loggers.flush()
+        return path
+
+    def on_env_step(self, trainer: Any) -> None:
+        if crossed(trainer, self.every):
+            self.save(trainer)
+
+    def on_fit_end(self, trainer: Any) -> None:
+        # After a numerical fault the last good checkpoint must survive untouched.
+        if not trainer.crashed:
+            self.save(trainer)
+
+
+def load_checkpoint(run_dir: str | Path) -> dict | None:
+    """The run's checkpoint, or None when there is none; a torn file is reported and skipped."""
+    path = Checkpoint.path(run_dir)
+    if not path.exists():
+        return None
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # a truncated or corrupt file: start from the replay alone
+        warnings.warn(f"checkpoint {path} is unreadable ({type(error).__name__}: {error}); ignoring it")
+        return None
+
+
+class LogVideo:
+    """Every `every` env steps: the evaluation episode and, for decoders, the open-loop prediction."""
+
+    def __init__(self, every: int = 50_000, fps: int = 20, context: int = 5, samples: int = 4):
+        self.every, self.fps = _positive("log_video.every", every), _positive("log_video.fps", fps)
+        self.context, self.samples = context, samples
+        self.last_step: int | None = None
+
+    def on_env_step(self, trainer: Any) -> None:
+        if crossed(trainer, self.every) and trainer.update_step > 0:
+            self.log(trainer)
+
+    def on_fit_end(self, trainer: Any) -> None:
+        if trainer.update_step > 0 and not trainer.crashed and self.last_step != trainer.env_step:
+            self.log(trainer)
+
+    def log(self, trainer: Any) -> None:
+        self.last_step = trainer.env_step
+        if trainer.last_eval_frames is not None:
+            trainer.loggers.log_video("eval/episode", trainer.last_eval_frames, trainer.env_step, self.fps)
+            trainer.last_eval_frames = None
+        length = min(trainer.batch_length, max(self.context + 1, trainer.batch_length))
+        if not trainer.replay.has_sequences(length):
+            return
+        batch = trainer._batch_to_device(trainer.replay.sample(self.samples, length))
+        with torch.no_grad():
+            video = trainer.agent.world_model.open_loop_prediction(batch, context=self.context)
+        if video is not None:  # (N, T, 3, H, 3W) in [0, 1]: truth | model | error
+            frames = (video.float().clamp(0, 1) * 255).to(torch.uint8)
+            frames = torch.cat(list(frames), dim=-2)  # samples stacked vertically: (T, 3, N·H, 3W)
+            trainer.loggers.log_video("world_model/open_loop", frames.permute(0, 2, 3, 1).cpu().numpy(),
+                                      trainer.env_step, self.fps)
+
+
+class ProgressBar:
+    """tqdm over env steps with fps, last returns and ETA."""
+
+    def __init__(self, refresh_every: int = 100):
+        self.refresh_every = refresh_every
+        self.bar = None
+
+    def on_fit_start(self, trainer: Any) -> None:
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=trainer.steps, initial=trainer.env_step, unit="step", dynamic_ncols=True,
+                        desc="env steps", disable=os.environ.get("BTRL_NO_PROGRESS") == "1")
+        self.shown = trainer.env_step
+
+    def on_env_step(self, trainer: Any) -> None:
+        if trainer.env_step - self.shown >= self.refresh_every or trainer.env_step >= trainer.steps:
+            self.bar.update(trainer.env_step - self.shown)
+            self.shown = trainer.env_step
+            postfix = {"fps": f"{trainer.fps:.0f}", "updates": trainer.update_step}
+            if trainer.last_train_return is not None:
+                postfix["return"] = f"{trainer.last_train_return:.1f}"
+            if trainer.last_eval_return is not None:
+                postfix["eval"] = f"{trainer.last_eval_return:.1f}"
+            self.bar.set_postfix(postfix, refresh=False)
+
+    def on_fit_end(self, trainer: Any) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class InjectNonFinite:
+    """Fault injection for tests and drills: makes the model loss NaN on the given update numbers."""
+
+    def __init__(self, updates: list[int] | None = None, every_from: int | None = None):
+        self.updates = set(updates or [])
+        self.every_from = every_from
+
+    def on_before_backward(self, trainer: Any, losses: dict) -> None:
+        step = trainer.update_step
+        if step in self.updates or (self.every_from is not None and step >= self.every_from):
+            losses["model"] = losses["model"] * float("nan")

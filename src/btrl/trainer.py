@@ -1,0 +1,318 @@
+"""The training loop and its schedules — the only place that calls backward, clips and steps optimizers.
+
+Lightning-style: the agent computes losses (`training_step`) and names its optimizers
+(`configure_optimizers`); evaluation, checkpoints, videos and the progress bar are callbacks.
+All schedules count environment frames (action repeat included), as papers report them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import random
+import signal
+import time
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from btrl.errors import ConfigError
+
+
+class NonFiniteError(RuntimeError):
+    """Raised after too many consecutive updates with a non-finite loss or gradient."""
+
+
+def resolve_device(device: str) -> torch.device:
+    """'auto' picks CUDA when present, else CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+class Trainer:
+    """Collects experience, updates the agent on replayed sequences, and drives the callbacks."""
+
+    def __init__(self, steps: int = 500_000, prefill: int = 5000, train_every: int = 1000,
+                 train_ratio: float = 0.1, batch_size: int = 50, batch_length: int = 50,
+                 log_every: int = 100, precision: str = "32", max_nonfinite: int = 10,
+                 device: str = "auto", callbacks: Iterable[Any] = ()):
+        for name, value in {"steps": steps, "train_every": train_every, "batch_size": batch_size,
+                            "batch_length": batch_length, "log_every": log_every,
+                            "max_nonfinite": max_nonfinite}.items():
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ConfigError(f"trainer.{name} must be a positive integer, got {value!r}")
+        if not isinstance(prefill, int) or prefill < 0:
+            raise ConfigError(f"trainer.prefill must be a non-negative integer, got {prefill!r}")
+        if not train_ratio > 0:
+            raise ConfigError(f"trainer.train_ratio must be positive, got {train_ratio!r}")
+        if precision not in ("32", "bf16"):
+            raise ConfigError(f"trainer.precision must be '32' or 'bf16', got {precision!r}")
+        self.steps, self.prefill, self.train_every, self.train_ratio = steps, prefill, train_every, train_ratio
+        self.batch_size, self.batch_length, self.log_every = batch_size, batch_length, log_every
+        self.precision, self.max_nonfinite = precision, max_nonfinite
+        self.device = resolve_device(device)
+        self.callbacks = list(callbacks)
+        # Counters saved in checkpoints.
+        self.env_step = 0
+        self.update_step = 0
+        self.episodes = 0
+        self.skipped_updates = 0
+        self.nonfinite_streak = 0
+        # Run-time state that callbacks read.
+        self.should_stop = False
+        self.crashed = False
+        self.last_train_return: float | None = None
+        self.last_eval_return: float | None = None
+        self.last_eval_frames: np.ndarray | None = None
+        self.fps = 0.0
+        self._action_rng = np.random.default_rng(0)
+
+    # ----------------------------------------------------------------------------------- the loop
+    def fit(self, agent: torch.nn.Module, train_env: Any, eval_env: Any, replay: Any, loggers: Any,
+            run_dir: str | Path, action_repeat: int, checkpoint: dict | None = None) -> None:
+        """Train until `steps` env steps, a stop signal, or a fault; callbacks see every phase."""
+        self.agent, self.train_env, self.eval_env = agent.to(self.device), train_env, eval_env
+        self.replay, self.loggers, self.run_dir = replay, loggers, Path(run_dir)
+        self.action_repeat = action_repeat
+        self.optimizers = agent.configure_optimizers()
+        if checkpoint is not None:
+            self.load_state_dict(checkpoint)
+        self._reset_episode(first=checkpoint is None)
+        self._call("on_fit_start")
+        self._fps_clock = (time.perf_counter(), self.env_step)
+        self.crashed = False
+        try:
+            with self._stop_on_signals():
+                while self.env_step < self.steps and not self.should_stop:
+                    self._collect_step(random_action=self.env_step < self.prefill)
+                    if self._updates_due_now():
+                        self._train_burst()
+                    self._call("on_env_step")
+        except BaseException:
+            self.crashed = True  # callbacks must not overwrite the last good checkpoint
+            raise
+        finally:
+            self._call("on_fit_end")
+            self.loggers.flush()
+
+    def _updates_due_now(self) -> bool:
+        """Bursts of updates every `train_every` env steps, the first right after prefill."""
+        if self.env_step < self.prefill or not self.replay.has_sequences(self.batch_length):
+            return False
+        return self.env_step % self.train_every < self.action_repeat or self.update_step == 0
+
+    def _train_burst(self) -> None:
+        # Updates owed so far: train_ratio per env step since prefill, plus one burst to start with
+        # (Dreamer's pretraining), so a resumed run owes exactly what it would have.
+        owed = math.floor(self.train_ratio * (self.env_step - self.prefill + self.train_every))
+        for _ in range(max(0, owed - self.update_step)):
+            self.update()
+            if self.should_stop:
+                return
+
+    # ------------------------------------------------------------------------------- collection
+    def _reset_episode(self, first: bool = False) -> None:
+        seed = self._env_seed if first else None
+        obs, _ = self.train_env.reset(seed=seed)
+        action_dim = self.train_env.action_space.shape[0]
+        self._episode = {"obs": [obs], "action": [np.zeros(action_dim, np.float32)], "reward": [0.0],
+                         "is_first": [True], "is_terminal": [False]}
+        self._episode_return = 0.0
+        self._policy_state = self.agent.initial_state(1, self.device)
+
+    _env_seed: int | None = None
+
+    def set_seed(self, seed: int) -> None:
+        """Seed python, numpy, torch and the environments' first reset."""
+        random.seed(seed)
+        np.random.seed(seed)
+        torch.manual_seed(seed)
+        self._env_seed = seed
+        self._action_rng = np.random.default_rng(seed)
+
+    def _collect_step(self, random_action: bool) -> None:
+        obs = self._episode["obs"][-1]
+        if random_action:
+            low, high = self.train_env.action_space.low, self.train_env.action_space.high
+            action = self._action_rng.uniform(low, high).astype(np.float32)
+        else:
+            obs_t = torch.as_tensor(obs, device=self.device)[None]  # (1, H, W, 3) uint8
+            action_t, self._policy_state = self.agent.act(obs_t, self._policy_state, explore=True)
+            action = action_t[0].cpu().numpy().astype(np.float32)
+        obs, reward, terminated, truncated, _ = self.train_env.step(action)
+        self.env_step += self.action_repeat
+        ep = self._episode
+        ep["obs"].append(obs)
+        ep["action"].append(action)
+        ep["reward"].append(float(reward))
+        ep["is_first"].append(False)
+        ep["is_terminal"].append(bool(terminated))
+        self._episode_return += float(reward)
+        if terminated or truncated:
+            self._finish_episode()
+
+    def _finish_episode(self) -> None:
+        ep = self._episode
+        episode = {"obs": np.stack(ep["obs"]).astype(np.uint8),
+                   "action": np.stack(ep["action"]).astype(np.float32),
+                   "reward": np.asarray(ep["reward"], np.float32),
+                   "is_first": np.asarray(ep["is_first"], bool),
+                   "is_terminal": np.asarray(ep["is_terminal"], bool)}
+        self.replay.add_episode(episode)
+        self.episodes += 1
+        self.last_train_return = self._episode_return
+        now = time.perf_counter()
+        start_time, start_step = self._fps_clock
+        self.fps = (self.env_step - start_step) / max(now - start_time, 1e-9)
+        self._fps_clock = (now, self.env_step)
+        self.loggers.log_scalars({"train/return": self._episode_return, "train/length": len(ep["reward"]) - 1,
+                                  "train/episodes": self.episodes, "env/fps": self.fps,
+                                  "replay/frames": self.replay.num_frames}, self.env_step)
+        self._call("on_episode_end")
+        self._reset_episode()
+
+    # ---------------------------------------------------------------------------------- updates
+    def _batch_to_device(self, batch: dict[str, np.ndarray]) -> dict[str, Tensor]:
+        # Images travel as uint8 (4× less than float); the world model scales them on the device.
+        return {k: torch.as_tensor(v).to(self.device, non_blocking=True) for k, v in batch.items()}
+
+    def update(self) -> dict[str, Tensor]:
+        """One update of every optimizer on a fresh batch; skips it when anything is non-finite."""
+        log_now = (self.update_step + 1) % self.log_every == 0
+        batch = self._batch_to_device(self.replay.sample(self.batch_size, self.batch_length))
+        autocast = torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
+        with autocast:
+            losses, metrics = self.agent.training_step(batch, diagnostics=log_now)
+        self._call("on_before_backward", losses=losses)
+        for spec in self.optimizers.values():
+            spec.optimizer.zero_grad(set_to_none=True)
+        # One backward for all: each loss's graph reaches only its own optimizer's parameters
+        # (the behaviour learner freezes the world model and critic while it imagines).
+        torch.stack([loss.float() for loss in losses.values()]).sum().backward()
+        norms = {name: torch.nn.utils.clip_grad_norm_(spec.params, spec.clip)
+                 for name, spec in self.optimizers.items()}
+        health = torch.stack([*(l.detach().float() for l in losses.values()), *norms.values()])
+        if bool(torch.isfinite(health).all()):  # the one host sync of an update
+            for spec in self.optimizers.values():
+                spec.optimizer.step()
+            self.nonfinite_streak = 0
+        else:
+            self._skip_update(losses, norms)
+        self.update_step += 1
+        metrics.update({f"grad_norm/{name}": norm.detach() for name, norm in norms.items()})
+        if log_now:
+            self._log_update(metrics)
+        return metrics
+
+    def _skip_update(self, losses: dict[str, Tensor], norms: dict[str, Tensor]) -> None:
+        for spec in self.optimizers.values():
+            spec.optimizer.zero_grad(set_to_none=True)
+        self.skipped_updates += 1
+        self.nonfinite_streak += 1
+        bad = [f"loss/{k}" for k, v in losses.items() if not torch.isfinite(v).all()]
+        bad += [f"grad_norm/{k}" for k, v in norms.items() if not torch.isfinite(v).all()]
+        self.loggers.log_scalars({"train/skipped_updates": self.skipped_updates}, self.env_step)
+        if self.nonfinite_streak >= self.max_nonfinite:
+            raise NonFiniteError(
+                f"{self.nonfinite_streak} updates in a row had non-finite values in {', '.join(bad)} "
+                f"(at env step {self.env_step}, update {self.update_step}); the last good checkpoint "
+                f"is kept in {self.run_dir / 'checkpoints'}")
+
+    def _log_update(self, metrics: dict[str, Tensor]) -> None:
+        scalars = {k: v for k, v in metrics.items() if not k.startswith("image/")}
+        values = torch.stack([v.detach().float().reshape(()) for v in scalars.values()]).cpu().tolist()
+        logged = dict(zip(scalars, values))
+        logged.update({"train/updates": self.update_step, "train/skipped_updates": self.skipped_updates})
+        self.loggers.log_scalars(logged, self.env_step)
+        for key, image in metrics.items():
+            if key.startswith("image/"):
+                img = (image.detach().float().clamp(0, 1) * 255).to(torch.uint8)  # (C, H, W)
+                img = img.expand(3, *img.shape[1:]) if img.shape[0] == 1 else img
+                self.loggers.log_image(key[len("image/"):], img.permute(1, 2, 0).cpu().numpy(), self.env_step)
+        self._call("on_log", metrics=logged)
+
+    # ------------------------------------------------------------------------------- evaluation
+    @torch.no_grad()
+    def evaluate(self, episodes: int, record: bool = False) -> dict[str, float]:
+        """Returns of `episodes` episodes on the eval videos with the actor's mode; frames of the first."""
+        returns, frames = [], []
+        for i in range(episodes):
+            obs, _ = self.eval_env.reset(seed=None)
+            state = self.agent.initial_state(1, self.device)
+            total, done = 0.0, False
+            while not done:
+                if record and i == 0:
+                    frames.append(obs)
+                obs_t = torch.as_tensor(obs, device=self.device)[None]
+                action, state = self.agent.act(obs_t, state, explore=False)
+                obs, reward, terminated, truncated, _ = self.eval_env.step(action[0].cpu().numpy())
+                total += float(reward)
+                done = terminated or truncated
+            returns.append(total)
+        self.last_eval_return = float(np.mean(returns))
+        self.last_eval_frames = np.stack(frames) if frames else None
+        result = {"eval/return": self.last_eval_return, "eval/return_std": float(np.std(returns)),
+                  "eval/episodes": float(episodes)}
+        self.loggers.log_scalars(result, self.env_step)
+        return result
+
+    # ------------------------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        """Everything a resumed run needs, besides the replay (which lives on disk)."""
+        return {
+            "agent": self.agent.state_dict(),
+            "optimizers": {k: s.optimizer.state_dict() for k, s in self.optimizers.items()},
+            "counters": {"env_step": self.env_step, "update_step": self.update_step, "episodes": self.episodes,
+                         "skipped_updates": self.skipped_updates},
+            "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
+                    "torch": torch.get_rng_state(), "action": self._action_rng.bit_generator.state,
+                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a `state_dict()`."""
+        self.agent.load_state_dict(state["agent"])
+        for name, spec in self.optimizers.items():
+            spec.optimizer.load_state_dict(state["optimizers"][name])
+        counters = state["counters"]
+        self.env_step, self.update_step = counters["env_step"], counters["update_step"]
+        self.episodes, self.skipped_updates = counters["episodes"], counters["skipped_updates"]
+        rng = state["rng"]
+        random.setstate(rng["python"])
+        np.random.set_state(rng["numpy"])
+        torch.set_rng_state(rng["torch"])
+        self._action_rng.bit_generator.state = rng["action"]
+        if rng.get("cuda") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rng["cuda"])
+
+    # ---------------------------------------------------------------------------------- plumbing
+    def _call(self, hook: str, **kwargs: Any) -> None:
+        for callback in self.callbacks:
+            method = getattr(callback, hook, None)
+            if method is not None:
+                method(self, **kwargs)
+
+    @contextlib.contextmanager
+    def _stop_on_signals(self):
+        """SIGINT/SIGTERM finish the current step, then stop with a final checkpoint."""
+        def request_stop(signum, frame):
+            if self.should_stop:  # a second signal means: stop now
+                raise KeyboardInterrupt
+            self.should_stop = True
+            print(f"\nbtrl: got signal {signum}; stopping after this step with a checkpoint", flush=True)
+
+        previous = {}
+        try:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, request_stop)
+        except ValueError:  # not the main thread (e.g. some launchers): no handlers
+            pass
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)

@@ -1,0 +1,64 @@
+"""End to end through the real CLI: each objective trains, evaluates, logs, checkpoints and resumes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from cli import read_metrics, train
+
+pytestmark = pytest.mark.slow
+
+
+def tb_tags(run_dir: Path) -> tuple[dict, EventAccumulator]:
+    acc = EventAccumulator(str(run_dir / "tb"), size_guidance={"scalars": 0, "images": 0})
+    acc.Reload()
+    return acc.Tags(), acc
+
+
+@pytest.mark.parametrize("objective", ["btrl", "cvrl", "dreamer"])
+def test_smoke_run_writes_everything(tmp_path, objective):
+    run_dir = tmp_path / objective
+    train("experiment=smoke", f"objective={objective}", f"hydra.run.dir={run_dir}")
+    tags, acc = tb_tags(run_dir)
+    for tag in ("train/return", "eval/return", "loss/model", "loss/actor", "loss/critic", "loss/kl", "env/fps"):
+        assert tag in tags["scalars"], (tag, tags["scalars"])
+    assert "eval/episode" in tags["images"]  # the evaluation video
+    if objective == "dreamer":
+        assert "world_model/open_loop" in tags["images"]
+    if objective == "btrl":
+        assert any("cross_correlation" in t for t in tags["images"]), tags["images"]
+    assert all(torch.isfinite(torch.tensor(e.value)) for e in acc.Scalars("loss/model"))
+    metrics = read_metrics(run_dir)
+    assert any("eval/return" in m for m in metrics) and any("loss/model" in m for m in metrics)
+    assert max(m["step"] for m in metrics) == 400
+    assert (run_dir / "checkpoints" / "latest.pt").exists()
+    episodes = sorted((run_dir / "episodes").glob("*.npz"))
+    assert len(episodes) == 4  # 400 env steps / 100 per episode
+    ckpt = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    assert ckpt["counters"]["env_step"] == 400 and ckpt["counters"]["update_step"] == 8
+
+
+def test_resume_continues_counters(tmp_path):
+    run_dir = tmp_path / "run"
+    train("experiment=smoke", f"hydra.run.dir={run_dir}")
+    train("experiment=smoke", f"resume={run_dir}", "trainer.steps=600")
+    ckpt = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    assert ckpt["counters"]["env_step"] == 600
+    assert ckpt["counters"]["update_step"] == 12  # 2 more per 100 env steps
+    assert len(list((run_dir / "episodes").glob("*.npz"))) == 6
+    steps = [m["step"] for m in read_metrics(run_dir) if "train/return" in m]
+    assert steps == [100, 200, 300, 400, 500, 600]  # appended, nothing duplicated
+    # The first start's Hydra record is kept, not overwritten by the resume.
+    assert "resume" not in (run_dir / ".hydra" / "overrides.yaml").read_text()
+
+
+def test_resume_refuses_a_different_experiment(tmp_path):
+    run_dir = tmp_path / "run"
+    train("experiment=smoke", "trainer.steps=200", "callbacks.evaluate.every=200", f"hydra.run.dir={run_dir}")
+    proc = train("experiment=smoke", f"resume={run_dir}", "objective=cvrl", check=False)
+    assert proc.returncode != 0
+    assert "objective" in proc.stderr and "Traceback" not in proc.stderr
