@@ -12,3 +12,6 @@ log_video:
   fps: 20
 progress:
   _target_: btrl.callbacks.ProgressBar
+collapse_watch:
+  _target_: btrl.callbacks.CollapseWatch
+  max_rank: 1.1        # warn once when diagnostics/{feat,embed}/effective_rank falls to this (1 = constant)

@@ -1,5 +1,7 @@
 # @package _global_
-# Figure 5.4: λ, the weight of the off-diagonal Barlow Twins term (the report's optimum: 0.01).
+# Figure 5.4: λ, the weight of the off-diagonal Barlow Twins term, on natural cheetah_run
+# (the report's optimum: 0.01). 4 values × 3 seeds = 12 runs.
+#   btrl-train -m experiment=ablate_bt_lambda
 defaults:
   - override /objective: btrl
   - override /task: cheetah_run

@@ -1,5 +1,7 @@
 # @package _global_
-# Figure 5.2: BTRL projection dimension on natural cheetah_run. BTRL-only keys live in their own file.
+# Figure 5.2: BTRL projection dimension on natural cheetah_run (2 values × 3 seeds = 6 runs).
+#   btrl-train -m experiment=ablate_proj_dim
+# A key only BTRL has, so this sweep lives in its own file rather than crossed with `objective`.
 defaults:
   - override /objective: btrl
   - override /task: cheetah_run

@@ -1,7 +1,8 @@
 # @package _global_
 # Figure 5.1 of the report: Dreamer vs CVRL vs BTRL on the six natural-background tasks, 3 seeds, 500k env steps.
-#   btrl-train -m experiment=paper_main                         (162 runs; add hydra/launcher=joblib|btrl_slurm)
-#   btrl-train -m experiment=paper_main seed=0 trainer.steps=50000 model=small   (a quick look)
+#   btrl-train -m experiment=paper_main hydra/launcher=btrl_slurm      (3 × 6 × 3 = 54 runs)
+# A sweep key given on the command line replaces this file's values for it, so it shrinks the sweep:
+#   btrl-train -m 'experiment=[paper_main,smoke]' seed=0 task=cartpole_swingup    (3 runs at smoke scale)
 defaults:
   - override /background: builtin
 

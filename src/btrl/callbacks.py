@@ -1,4 +1,5 @@
-"""Callbacks: what happens around the core loop (evaluation, checkpoints, videos, progress, fault injection).
+"""Callbacks: what happens around the core loop (evaluation, checkpoints, videos, progress, collapse watch,
+fault injection).
 
 Hooks a callback may define, each called with the Trainer first:
 on_fit_start, on_env_step, on_episode_end, on_before_backward(losses), on_log(metrics), on_fit_end.
@@ -6,17 +7,21 @@ on_fit_start, on_env_step, on_episode_end, on_before_backward(losses), on_log(me
 
 from __future__ import annotations
 
+import io
+import logging
 import os
 import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from btrl.errors import ConfigError
 
 CHECKPOINT_NAME = "latest.pt"
+PREVIOUS_NAME = "previous.pt"  # the checkpoint before latest.pt: the fallback when latest.pt is unreadable
+
+log = logging.getLogger(__name__)
 
 
 def _positive(name: str, value: Any) -> int:
@@ -52,25 +57,31 @@ class Evaluate:
 
 
 class Checkpoint:
-    """Every `every` env steps and at the end: models, optimizers, counters, RNG states, written atomically."""
+    """Every `every` env steps and at the end: models, optimizers, counters, RNG states, written atomically.
+
+    The one before is kept as previous.pt, so a latest.pt damaged after it was written still leaves a start.
+    """
 
     def __init__(self, every: int = 10_000):
         self.every = _positive("checkpoint.every", every)
+        self.last_step: int | None = None
 
     @staticmethod
-    def path(run_dir: str | Path) -> Path:
-        return Path(run_dir) / "checkpoints" / CHECKPOINT_NAME
+    def path(run_dir: str | Path, name: str = CHECKPOINT_NAME) -> Path:
+        return Path(run_dir) / "checkpoints" / name
 
     def save(self, trainer: Any) -> Path:
         from btrl.utils.io import atomic_write_bytes
-        import io
 
         buffer = io.BytesIO()
         torch.save(trainer.state_dict(), buffer)
         path = self.path(trainer.run_dir)
         path.parent.mkdir(parents=True, exist_ok=True)
+        if path.exists():
+            _keep_as_previous(path)
         atomic_write_bytes(path, buffer.getvalue())
         trainer.loggers.flush()
+        self.last_step = trainer.env_step
         return path
 
     def on_env_step(self, trainer: Any) -> None:
@@ -79,20 +90,49 @@ class Checkpoint:
 
     def on_fit_end(self, trainer: Any) -> None:
         # After a numerical fault the last good checkpoint must survive untouched.
-        if not trainer.crashed:
+        if not trainer.crashed and self.last_step != trainer.env_step:
             self.save(trainer)
 
 
-def load_checkpoint(run_dir: str | Path) -> dict | None:
-    """The run's checkpoint, or None when there is none; a torn file is reported and skipped."""
-    path = Checkpoint.path(run_dir)
-    if not path.exists():
-        return None
+def _keep_as_previous(path: Path) -> None:
+    # A hard link under a temporary name, then an atomic rename: latest.pt stays in place all along.
+    from btrl.utils.io import atomic_write_bytes, is_temporary
+
+    previous = path.with_name(PREVIOUS_NAME)
+    tmp = path.with_name(f".{PREVIOUS_NAME}.{os.getpid()}.link.tmp")
+    assert is_temporary(tmp)
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as error:  # a truncated or corrupt file: start from the replay alone
-        warnings.warn(f"checkpoint {path} is unreadable ({type(error).__name__}: {error}); ignoring it")
-        return None
+        if tmp.exists():
+            tmp.unlink()
+        os.link(path, tmp)
+        os.replace(tmp, previous)
+    except OSError:  # no hard links on this file system: copy
+        atomic_write_bytes(previous, path.read_bytes())
+
+
+def _read_checkpoint(path: Path) -> dict:
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or not {"agent", "optimizers", "counters", "rng"} <= set(state):
+        raise ValueError("not a btrl checkpoint (keys agent, optimizers, counters, rng missing)")
+    return state
+
+
+def load_checkpoint(run_dir: str | Path) -> dict | None:
+    """latest.pt, else previous.pt when latest is unreadable (with a warning naming it), else None."""
+    for name in (CHECKPOINT_NAME, PREVIOUS_NAME):
+        path = Checkpoint.path(run_dir, name)
+        if not path.exists():
+            continue
+        try:
+            state = _read_checkpoint(path)
+        except Exception as error:  # a truncated or corrupt file: try the one before
+            warnings.warn(f"checkpoint {path} is unreadable ({type(error).__name__}: {error}); ignoring it",
+                          stacklevel=2)
+            continue
+        if name != CHECKPOINT_NAME:
+            warnings.warn(f"resuming from {path} (env step {state['counters']['env_step']})", stacklevel=2)
+        return state
+    return None
 
 
 class LogVideo:
@@ -157,6 +197,32 @@ class ProgressBar:
     def on_fit_end(self, trainer: Any) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+class CollapseWatch:
+    """Warns once per representation when the logged diagnostics show complete collapse.
+
+    Collapse: effective rank at most `max_rank` (a constant representation has effective rank exactly 1).
+    The diagnostics (`diagnostics/<name>/effective_rank`) are computed by the world model at log steps.
+    """
+
+    def __init__(self, max_rank: float = 1.1, names: tuple[str, ...] = ("feat", "embed")):
+        if not max_rank >= 1:
+            raise ConfigError(f"callbacks.collapse_watch.max_rank must be >= 1, got {max_rank!r}")
+        self.max_rank, self.names = float(max_rank), tuple(names)
+        self.warned: dict[str, int] = {}  # name -> env step of the warning
+
+    def on_log(self, trainer: Any, metrics: dict) -> None:
+        for name in self.names:
+            rank = metrics.get(f"diagnostics/{name}/effective_rank")
+            if name in self.warned or rank is None or not rank <= self.max_rank:  # NaN is not collapse
+                continue
+            self.warned[name] = trainer.env_step
+            dead = metrics.get(f"diagnostics/{name}/dead_dims")
+            dead_text = "" if dead is None else f", {dead:.0f} dead dimensions"
+            log.warning(f"representation collapse: diagnostics/{name}/effective_rank = {rank:.3f}{dead_text} "
+                        f"at env step {trainer.env_step} (update {trainer.update_step}); the {name} is "
+                        "(nearly) constant across the batch")
 
 
 class InjectNonFinite:

@@ -10,8 +10,8 @@ import io
 import json
 import math
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 from torch.utils.tensorboard import SummaryWriter

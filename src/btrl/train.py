@@ -15,10 +15,13 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue
 
-from btrl.config_checks import check_disk_space, resume_differences, validate
+from btrl.config_checks import (check_disk_space, check_overrides, check_run_dir, resume_differences,
+                                validate)
 from btrl.errors import ConfigError
 
 # A resumed run writes into its own directory and leaves the .hydra files of its first start alone.
@@ -29,13 +32,21 @@ OmegaConf.register_new_resolver("btrl_output_subdir", lambda resume: None if res
 
 def _resume_config(run_dir: Path, cfg: DictConfig) -> None:
     """Refuse a resume whose config differs from the run's in a way that matters."""
-    saved_path = run_dir / ".hydra" / "config.yaml"
-    if not saved_path.exists():
-        raise ConfigError(f"resume={run_dir}: not a btrl run directory (no .hydra/config.yaml)")
+    saved_path = check_run_dir(run_dir) / ".hydra" / "config.yaml"
     diffs = resume_differences(OmegaConf.load(saved_path), cfg)
     if diffs:
         raise ConfigError(f"resume={run_dir}: the config differs from the run's in what matters: "
                           + " | ".join(diffs))
+
+
+def _instantiate(node: DictConfig, **kwargs):
+    """hydra's instantiate, with a ConfigError raised inside a constructor passed on as itself."""
+    try:
+        return instantiate(node, **kwargs)
+    except InstantiationException as error:
+        if isinstance(error.__cause__, ConfigError):
+            raise error.__cause__ from None
+        raise ConfigError(str(error).strip().splitlines()[0]) from error
 
 
 def build(cfg: DictConfig, run_dir: Path):
@@ -49,22 +60,31 @@ def build(cfg: DictConfig, run_dir: Path):
         return make_env(task=cfg.task.name, background=cfg.background.source, split=split, seed=seed,
                         mask=cfg.background.mask, grayscale=cfg.background.grayscale, **cfg.env)
 
-    train_env = env("train", cfg.seed)
-    eval_env = env("eval", cfg.seed + 10_000)
-    action_dim = int(train_env.action_space.shape[0])
-    size = cfg.env.size
-    world_model = instantiate(cfg.model)(obs_shape=(3, size, size), action_dim=action_dim,
-                                         objective=instantiate(cfg.objective))
-    behavior = instantiate(cfg.behavior)(feat_dim=world_model.rssm.feat_dim, action_dim=action_dim)
-    agent = instantiate(cfg.agent)(world_model=world_model, behavior=behavior)
-    replay = EpisodeReplay(run_dir / "episodes", capacity_frames=cfg.replay.capacity_frames, seed=cfg.seed)
-    replay.load()
-    callbacks = [instantiate(c) for c in cfg.callbacks.values() if c is not None]
-    trainer = instantiate(cfg.trainer, _partial_=True)(device=cfg.device, callbacks=callbacks)
-    checkpoint = load_checkpoint(run_dir) if cfg.resume else None
-    resume_step = checkpoint["counters"]["env_step"] if checkpoint else None
-    loggers = Loggers([TensorBoardLogger(run_dir / "tb", resume_step),
-                       JsonlLogger(run_dir / "metrics.jsonl", resume_step)])
+    # The parts that need no simulator first, so their bad input fails before an EGL context exists.
+    callbacks = [_instantiate(c) for c in cfg.callbacks.values() if c is not None]
+    trainer = _instantiate(cfg.trainer, _partial_=True)(device=cfg.device, callbacks=callbacks)
+    envs = []
+    try:
+        envs.append(env("train", cfg.seed))
+        envs.append(env("eval", cfg.seed + 10_000))
+        train_env, eval_env = envs
+        action_dim = int(train_env.action_space.shape[0])
+        size = cfg.env.size
+        world_model = _instantiate(cfg.model)(obs_shape=(3, size, size), action_dim=action_dim,
+                                             objective=_instantiate(cfg.objective))
+        behavior = _instantiate(cfg.behavior)(feat_dim=world_model.rssm.feat_dim, action_dim=action_dim)
+        agent = _instantiate(cfg.agent)(world_model=world_model, behavior=behavior)
+        replay = EpisodeReplay(run_dir / "episodes", capacity_frames=cfg.replay.capacity_frames, seed=cfg.seed)
+        replay.load()
+        checkpoint = load_checkpoint(run_dir) if cfg.resume else None
+        # Without a readable checkpoint a resume starts over on the reloaded episodes: old metrics are dropped.
+        resume_step = checkpoint["counters"]["env_step"] if checkpoint else (0 if cfg.resume else None)
+        loggers = Loggers([TensorBoardLogger(run_dir / "tb", resume_step),
+                           JsonlLogger(run_dir / "metrics.jsonl", resume_step)])
+    except BaseException:
+        for opened in envs:
+            opened.close()
+        raise
     return trainer, agent, train_env, eval_env, replay, loggers, checkpoint
 
 
@@ -76,6 +96,8 @@ def _quiet_third_party_logs() -> None:
 
 def run(cfg: DictConfig) -> Path:
     """Validate, build and train; returns the run directory."""
+    from btrl.trainer import seed_everything
+
     _quiet_third_party_logs()
     validate(cfg)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
@@ -90,6 +112,7 @@ def run(cfg: DictConfig) -> Path:
     (run_dir / "run.json").write_text(json.dumps({
         "objective": HydraConfig.get().runtime.choices.get("objective"), "task": cfg.task.name,
         "background": str(cfg.background.source), "seed": cfg.seed}) + "\n")
+    seed_everything(cfg.seed)  # before build: the initial weights come from torch's RNG
     trainer, agent, train_env, eval_env, replay, loggers, checkpoint = build(cfg, run_dir)
     trainer.set_seed(cfg.seed)
     try:
@@ -99,23 +122,51 @@ def run(cfg: DictConfig) -> Path:
         loggers.close()
         train_env.close()
         eval_env.close()
-    print(f"btrl: run directory {run_dir} (env steps {trainer.env_step}, updates {trainer.update_step}, "
+    stopped = f"stopped by a signal (continue with resume={run_dir}); " if trainer.should_stop else ""
+    print(f"btrl: {stopped}run directory {run_dir} (env steps {trainer.env_step}, updates {trainer.update_step}, "
           f"episodes {trainer.episodes})")
     return run_dir
 
 
+def _fail(error: BaseException) -> None:
+    """One line on stderr and a non-zero exit; the traceback only with HYDRA_FULL_ERROR=1."""
+    from btrl.trainer import NonFiniteError
+
+    if os.environ.get("HYDRA_FULL_ERROR") == "1":
+        raise error
+    print(f"btrl: error: {error}", file=sys.stderr)
+    sys.exit(3 if isinstance(error, NonFiniteError) else 2)
+
+
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
-def main(cfg: DictConfig) -> None:
-    """Console script `btrl-train`."""
+def _hydra_main(cfg: DictConfig) -> None:
     from btrl.trainer import NonFiniteError
 
     try:
         run(cfg)
     except (ConfigError, NonFiniteError) as error:
-        if os.environ.get("HYDRA_FULL_ERROR") == "1":
-            raise
-        print(f"btrl: error: {error}", file=sys.stderr)
-        sys.exit(2 if isinstance(error, ConfigError) else 3)
+        _fail(error)
+    except MissingMandatoryValue as error:
+        _fail(ConfigError(f"{error.full_key} is not set (give {error.full_key}=...)"))
+
+
+def precheck(args: list[str]) -> None:
+    """Before Hydra makes a run directory: the command line composes, and (one run) its values are valid."""
+    cfg = check_overrides(args)
+    if cfg is None or "-m" in args or "--multirun" in args:
+        return
+    validate(cfg)
+    if cfg.resume:
+        check_run_dir(cfg.resume)
+
+
+def main() -> None:
+    """Console script `btrl-train`."""
+    try:
+        precheck(sys.argv[1:])
+    except ConfigError as error:
+        _fail(error)
+    _hydra_main()
 
 
 if __name__ == "__main__":

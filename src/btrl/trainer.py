@@ -12,8 +12,9 @@ import math
 import random
 import signal
 import time
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 import torch
@@ -24,6 +25,13 @@ from btrl.errors import ConfigError
 
 class NonFiniteError(RuntimeError):
     """Raised after too many consecutive updates with a non-finite loss or gradient."""
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch (CPU and every GPU)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -127,10 +135,8 @@ class Trainer:
     _env_seed: int | None = None
 
     def set_seed(self, seed: int) -> None:
-        """Seed python, numpy, torch and the environments' first reset."""
-        random.seed(seed)
-        np.random.seed(seed)
-        torch.manual_seed(seed)
+        """Seed python, numpy, torch, random actions and the environments' first reset."""
+        seed_everything(seed)
         self._env_seed = seed
         self._action_rng = np.random.default_rng(seed)
 
@@ -195,7 +201,7 @@ class Trainer:
         torch.stack([loss.float() for loss in losses.values()]).sum().backward()
         norms = {name: torch.nn.utils.clip_grad_norm_(spec.params, spec.clip)
                  for name, spec in self.optimizers.items()}
-        health = torch.stack([*(l.detach().float() for l in losses.values()), *norms.values()])
+        health = torch.stack([*(loss.detach().float() for loss in losses.values()), *norms.values()])
         if bool(torch.isfinite(health).all()):  # the one host sync of an update
             for spec in self.optimizers.values():
                 spec.optimizer.step()
