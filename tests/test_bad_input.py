@@ -1,4 +1,4 @@
-"""Every row of docs/bad_inputs.md: bad input fails before training, in one line that names the problem."""
+"""Every row of the README's bad-input table: bad input fails before training, in one line that names the problem."""
 
 from __future__ import annotations
 
@@ -204,7 +204,7 @@ def test_cli_full_error_shows_the_traceback(tmp_path):
 
 
 def test_docs_table_lists_every_case():
-    text = (ROOT / "docs" / "bad_inputs.md").read_text()
+    text = (ROOT / "README.md").read_text()
     for needle in ("objective=btrll", "trainer.stepz", "env.size=0", "objective.lambd=-0.1", "batch_length",
                    "background.source", "resume=", "disk space", "HYDRA_FULL_ERROR", "did you mean"):
         assert needle in text, needle
