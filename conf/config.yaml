@@ -27,6 +27,9 @@ agent:
   adam_eps: 1.0e-7  # the Keras default Dreamer used
   grad_clip: 100.0
   expl_noise: 0.3
+  # torch.compile the RSSM filter step and the imagination step (seconds to compile, eager if it fails).
+  compile: false
+  compile_mode: null  # on CUDA, reduce-overhead adds CUDA graphs
 
 replay:
   capacity_frames: 1000000

@@ -29,7 +29,8 @@ class Agent(nn.Module):
 
     def __init__(self, world_model: nn.Module, behavior: ActorCritic, model_lr: float = 6e-4,
                  actor_lr: float = 8e-5, critic_lr: float = 8e-5, adam_eps: float = 1e-7,
-                 grad_clip: float = 100.0, expl_noise: float = 0.3):
+                 grad_clip: float = 100.0, expl_noise: float = 0.3, compile: bool = False,
+                 compile_mode: str | None = None):
         super().__init__()
         for name, value in {"agent.model_lr": model_lr, "agent.actor_lr": actor_lr,
                             "agent.critic_lr": critic_lr, "agent.grad_clip": grad_clip}.items():
@@ -41,6 +42,18 @@ class Agent(nn.Module):
         self.behavior = behavior
         self.lrs = {"model": model_lr, "actor": actor_lr, "critic": critic_lr}
         self.adam_eps, self.grad_clip, self.expl_noise = adam_eps, grad_clip, expl_noise
+        if compile:
+            self.compile_steps(compile_mode)
+
+    def compile_steps(self, mode: str | None = None) -> None:
+        """torch.compile the update's per-step functions: the RSSM filter step and the imagination step.
+
+        Each is one small graph reused every step, so compiling takes seconds, not the minutes of the
+        unrolled loss; a failed compilation warns once and runs eagerly. On CUDA, mode='reduce-overhead'
+        adds CUDA graphs.
+        """
+        self.world_model.rssm.compile_steps(True, mode)
+        self.behavior.compile_steps(True, mode)
 
     def configure_optimizers(self) -> dict[str, OptimizerSpec]:
         """Adam for the world model (objective networks included), the actor and the critic."""

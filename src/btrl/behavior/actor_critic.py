@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from typing import Iterator
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -17,6 +17,8 @@ from torch import Tensor, nn
 from torch.distributions import Independent, Normal, TanhTransform, TransformedDistribution
 
 from btrl.errors import ConfigError
+from btrl.world_model.fast import MaybeCompiled
+from btrl.world_model.rssm import RSSMState
 
 
 def lambda_return(reward: Tensor, value: Tensor, discount: Tensor, bootstrap: Tensor,
@@ -73,14 +75,26 @@ class Actor(nn.Module):
         self.min_std = min_std
         self.mean_scale = mean_scale
 
-    def forward(self, feat: Tensor) -> Independent:
-        """Action distribution for feat (..., F); samples are (..., A)."""
+    def _mean_std(self, feat: Tensor) -> tuple[Tensor, Tensor]:
         mean, raw_std = self.net(feat).chunk(2, dim=-1)
         # Bounded mean keeps tanh out of saturation early in training.
         mean = self.mean_scale * torch.tanh(mean / self.mean_scale)
-        std = F.softplus(raw_std + self.std_shift) + self.min_std
+        return mean, F.softplus(raw_std + self.std_shift) + self.min_std
+
+    def forward(self, feat: Tensor) -> Independent:
+        """Action distribution for feat (..., F); samples are (..., A)."""
+        mean, std = self._mean_std(feat)
         dist = TransformedDistribution(Normal(mean, std), [TanhTransform(cache_size=1)])
         return Independent(dist, 1)
+
+    def rsample(self, feat: Tensor, noise: Tensor) -> Tensor:
+        """`forward(feat).rsample()` given its standard-normal draw `noise` (..., A), without the distribution.
+
+        The same arithmetic (tanh(mean + noise·std)); it skips the distribution objects, whose argument
+        validation costs a host sync per call, and it can be compiled.
+        """
+        mean, std = self._mean_std(feat)
+        return torch.tanh(mean + noise * std)
 
     def mode(self, feat: Tensor) -> Tensor:
         """The deterministic action used for evaluation: tanh of the Normal's mean."""
@@ -106,7 +120,7 @@ class ActorCritic(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, horizon: int = 15, gamma: float = 0.99,
                  lambda_: float = 0.95, actor_units: int = 400, actor_layers: int = 4,
                  critic_units: int = 400, critic_layers: int = 3, init_std: float = 5.0,
-                 min_std: float = 1e-4, mean_scale: float = 5.0):
+                 min_std: float = 1e-4, mean_scale: float = 5.0, compile: bool = False):
         super().__init__()
         if horizon < 1:
             raise ConfigError(f"behavior.horizon must be a positive integer, got {horizon}")
@@ -115,6 +129,32 @@ class ActorCritic(nn.Module):
         self.horizon, self.gamma, self.lambda_ = horizon, gamma, lambda_
         self.actor = Actor(feat_dim, action_dim, actor_units, actor_layers, init_std, min_std, mean_scale)
         self.critic = Critic(feat_dim, critic_units, critic_layers)
+        self.action_dim = action_dim
+        self.compile_steps(compile)
+
+    def compile_steps(self, enabled: bool = True, mode: str | None = None) -> None:
+        """torch.compile the imagination step (actor + prior, one graph); eager after one warning if it fails."""
+        self._step = MaybeCompiled(self._imagine_step, enabled, mode, name="imagination step")
+
+    def _imagine_step(self, rssm: nn.Module, feat: Tensor, stoch: Tensor, deter: Tensor, action_noise: Tensor,
+                      state_noise: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """One imagined step from feat (N, F) = deter ⊕ stoch -> next (feat, stoch, deter)."""
+        action = self.actor.rsample(feat, action_noise)  # (N, A)
+        prior = rssm._prior(stoch, deter, rssm._project_action(action), state_noise)
+        return prior.feat, prior.stoch, prior.deter
+
+    def imagine(self, rssm: nn.Module, start: RSSMState) -> Tensor:
+        """Features (H+1, N, F) of a rollout from start (N, ...): rssm.imagine with this actor, fused per step."""
+        feat, stoch, deter = start.feat, start.stoch, start.deter
+        feats = [feat]
+        for _ in range(self.horizon):
+            # Drawn outside the (possibly compiled) step, in the order actor(f).rsample() and img_step draw.
+            # float32 also under bf16 autocast, so a bf16 run samples what a float32 run samples.
+            action_noise = torch.randn(*stoch.shape[:-1], self.action_dim, device=feat.device)
+            state_noise = torch.randn_like(stoch, dtype=torch.float32)
+            feat, stoch, deter = self._step(rssm, feat, stoch, deter, action_noise, state_noise)
+            feats.append(feat)
+        return torch.stack(feats, 0)
 
     def loss(self, world_model: nn.Module, start: "RSSMState") -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """Actor and critic losses from rollouts that start at `start` (any leading dims, detached here)."""
@@ -122,8 +162,7 @@ class ActorCritic(nn.Module):
         with frozen(world_model, self.critic):
             # Actions are reparameterised samples, so the return's gradient reaches the actor through the
             # frozen dynamics, reward head and critic.
-            states, _ = world_model.rssm.imagine(lambda f: self.actor(f).rsample(), start, self.horizon)
-            feat = world_model.rssm.get_feat(states)  # (H+1, N, F)
+            feat = self.imagine(world_model.rssm, start)  # (H+1, N, F)
             reward = world_model.reward(feat[1:])  # (H, N)
             value = self.critic(feat[1:])  # (H, N)
         discount = torch.full_like(reward, self.gamma)

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from btrl.errors import ConfigError
+from btrl.world_model.fast import MaybeCompiled
 
 
 @dataclass
@@ -92,6 +93,12 @@ class RSSM(nn.Module):
         self.prior_head = nn.Linear(hidden, 2 * stoch)
         self.obs_in = nn.Linear(deter + embed_dim, hidden)
         self.post_head = nn.Linear(hidden, 2 * stoch)
+        # observe()'s per-step work, on plain tensors so it can be compiled (see compile_steps).
+        self._filter = MaybeCompiled(self._filter_step, name="RSSM filter step")
+
+    def compile_steps(self, enabled: bool = True, mode: str | None = None) -> None:
+        """torch.compile observe()'s step (one graph, reused for every t); eager after one warning if it fails."""
+        self._filter = MaybeCompiled(self._filter_step, enabled, mode, name="RSSM filter step")
 
     def initial(self, batch_size: int, device: torch.device | None = None,
                 dtype: torch.dtype | None = None) -> RSSMState:
@@ -106,27 +113,43 @@ class RSSM(nn.Module):
         """Features deter ⊕ stoch, (..., F)."""
         return state.feat
 
-    def _gaussian(self, stats: Tensor, deter: Tensor) -> RSSMState:
+    def _gaussian(self, stats: Tensor, deter: Tensor, noise: Tensor | None = None) -> RSSMState:
+        """State from (mean, raw std) stats; `noise` (N, S) is the standard-normal draw (drawn here if None)."""
         mean, std = stats.chunk(2, -1)
         std = F.softplus(std) + self.min_std
-        return RSSMState(mean, std, mean + std * torch.randn_like(std), deter)
+        noise = torch.randn_like(std) if noise is None else noise
+        return RSSMState(mean, std, mean + std * noise, deter)
 
-    def _img_step(self, prev: RSSMState, action_proj: Tensor) -> RSSMState:
+    def _img_step(self, prev: RSSMState, action_proj: Tensor, noise: Tensor | None = None) -> RSSMState:
         """Prior from prev and the already projected action W_a a (..., hidden)."""
-        w_stoch = self.img_in.weight[:, :self.stoch_dim]
-        x = F.elu(F.linear(prev.stoch, w_stoch, self.img_in.bias) + action_proj)  # (N, hidden)
-        deter = self.cell(x, prev.deter)  # (N, D)
-        return self._gaussian(self.prior_head(F.elu(self.img_out(deter))), deter)
+        return self._prior(prev.stoch, prev.deter, action_proj, noise)
 
-    def _obs_step(self, prev: RSSMState, action_proj: Tensor, embed_proj: Tensor,
-                  keep: Tensor | None) -> tuple[RSSMState, RSSMState]:
-        """(post, prior) from projected action and embed; keep (N, 1) is 0 where an episode starts."""
+    def _prior(self, stoch: Tensor, deter: Tensor, action_proj: Tensor, noise: Tensor | None = None) -> RSSMState:
+        """Prior state from the previous stoch (N, S), deter (N, D) and projected action (N, hidden)."""
+        w_stoch = self.img_in.weight[:, :self.stoch_dim]
+        x = F.elu(F.linear(stoch, w_stoch, self.img_in.bias) + action_proj)  # (N, hidden)
+        deter = self.cell(x, deter)  # (N, D)
+        return self._gaussian(self.prior_head(F.elu(self.img_out(deter))), deter, noise)
+
+    def _obs_step(self, prev: RSSMState, action_proj: Tensor, embed_proj: Tensor, keep: Tensor | None,
+                  noise: tuple[Tensor, Tensor] | tuple[None, None] = (None, None)) -> tuple[RSSMState, RSSMState]:
+        """(post, prior) from projected action and embed; keep (N, 1) is 0 where an episode starts.
+
+        noise: the (prior, posterior) standard-normal draws, drawn here (in that order) when None.
+        """
         if keep is not None:
             prev = prev._map(lambda x: x * keep)
-        prior = self._img_step(prev, action_proj)
+        prior = self._img_step(prev, action_proj, noise[0])
         w_deter = self.obs_in.weight[:, :self.deter_dim]
         x = F.elu(F.linear(prior.deter, w_deter, self.obs_in.bias) + embed_proj)  # (N, hidden)
-        return self._gaussian(self.post_head(x), prior.deter), prior
+        return self._gaussian(self.post_head(x), prior.deter, noise[1]), prior
+
+    def _filter_step(self, stoch: Tensor, deter: Tensor, action_proj: Tensor, embed_proj: Tensor, keep: Tensor,
+                     prior_noise: Tensor, post_noise: Tensor) -> tuple[Tensor, ...]:
+        """_obs_step on tensors (what torch.compile sees) -> post mean, std, stoch, prior mean, std, stoch, deter."""
+        prev = RSSMState(stoch, stoch, stoch, deter)  # mean/std of prev are not read
+        post, prior = self._obs_step(prev, action_proj, embed_proj, keep, (prior_noise, post_noise))
+        return post.mean, post.std, post.stoch, prior.mean, prior.std, prior.stoch, post.deter
 
     def _project_action(self, action: Tensor) -> Tensor:
         return F.linear(action, self.img_in.weight[:, self.stoch_dim:])
@@ -162,13 +185,22 @@ class RSSM(nn.Module):
         action_proj = self._project_action(action * keep)  # (B, T, hidden)
         embed_proj = self._project_embed(embed)  # (B, T, hidden)
         state = state if state is not None else self.initial(B, embed.device, embed.dtype)
-        posts, priors = [], []
+        stoch, deter = state.stoch, state.deter
+        steps = []
         for t in range(T):
-            post, prior = self._obs_step(state, action_proj[:, t], embed_proj[:, t], keep[:, t])
-            posts.append(post)
-            priors.append(prior)
-            state = post
-        return RSSMState.stack(posts, 1), RSSMState.stack(priors, 1)
+            # Noise is drawn here, outside the (possibly compiled) step, in the order the eager step draws it:
+            # compiled and eager filtering then sample the same states.
+            # float32 noise, also under bf16 autocast: a bf16 run then samples what the float32 run samples.
+            prior_noise = torch.randn_like(stoch, dtype=torch.float32)
+            post_noise = torch.randn_like(stoch, dtype=torch.float32)
+            out = self._filter(stoch, deter, action_proj[:, t], embed_proj[:, t], keep[:, t], prior_noise,
+                               post_noise)
+            steps.append(out)
+            stoch, deter = out[2], out[6]
+        # One stack per field at the end: cheaper under autograd than writing into a preallocated buffer,
+        # whose every slice assignment would be recorded (and, in backward, copied) separately.
+        pm, ps, pz, qm, qs, qz, d = (torch.stack(x, 1) for x in zip(*steps))  # (B, T, ...) each
+        return RSSMState(pm, ps, pz, d), RSSMState(qm, qs, qz, d)
 
     def imagine(self, policy: Callable[[Tensor], Tensor], start: RSSMState,
                 horizon: int) -> tuple[RSSMState, Tensor]:

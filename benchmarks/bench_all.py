@@ -1,0 +1,241 @@
+"""`make bench`: update, env and smoke-run timings in one run, written to results.json.
+
+(a) btrl's full update (world model + actor + critic: forward, one backward, clipping, Adam) for each objective,
+(b) the plain update of benchmarks/plain_update.py with the Dreamer objective, the baseline of every update/*
+    ratio, (c) env frames/s clean vs natural background (bench_env.run), (d) wall time per 1000 env steps of
+    an experiment=smoke run, split into collect / update / log.
+
+Updates are timed round-robin (each repeat times every variant once), so load from other processes on a
+shared CPU hits all variants alike. A variant is `objective[:precision][:compile]`, e.g. `btrl:bf16:compile`;
+`plain` is the baseline. Default: Dreamer v1 sizes, batch 50 x 50, 64 px, 2 threads, 1 warm-up + 3 repeats.
+`--quick`: small sizes, for a check that everything runs. `--device cuda` runs the updates on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import torch  # noqa: E402
+from _common import print_table, row, save_rows  # noqa: E402
+from bench_model import CONF, build, fake_batch  # noqa: E402
+from hydra.utils import instantiate  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+
+import plain_update  # noqa: E402
+from btrl.agent import Agent  # noqa: E402
+
+# The fast path as recommended: bf16 autocast where the CPU or GPU has bf16 matmuls, compiled steps.
+DEFAULT_VARIANTS = ("plain", "dreamer", "cvrl", "btrl", "dreamer:bf16", "cvrl:bf16", "btrl:bf16")
+
+
+def build_agent(objective: str, size: str, image: int, action_dim: int, behavior: dict | None = None,
+                compile: bool = False) -> Agent:
+    """Agent of conf/model/<size>, conf/objective/<objective>, conf/behavior/dreamer_v1 (+ overrides)."""
+    torch.manual_seed(0)
+    wm = build(size, objective, action_dim, image)
+    cfg = OmegaConf.merge(OmegaConf.load(CONF / "behavior" / "dreamer_v1.yaml"), behavior or {})
+    return Agent(wm, instantiate(cfg)(feat_dim=wm.rssm.feat_dim, action_dim=action_dim), compile=compile)
+
+
+def _variant_update(variant: str, args: argparse.Namespace, data: dict) -> tuple[Callable[[], object], float]:
+    """(update function, seconds its first call took: the compile time, for compiled variants)."""
+    device = torch.device(args.device)
+    parts = variant.split(":")
+    objective = "dreamer" if parts[0] == "plain" else parts[0]
+    precision = "bf16" if "bf16" in parts else "32"
+    agent = build_agent(objective, args.size, args.image, args.action_dim, args.behavior,
+                        compile="compile" in parts)
+    if parts[0] == "plain":
+        agent, losses_fn = plain_update.plain_copy(agent), plain_update.plain_losses
+    else:
+        def losses_fn(a, b):
+            # As Trainer.update with trainer.precision: autocast around training_step only.
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                return a.training_step(b)[0]
+    update = plain_update.make_update(agent.to(device), data, losses_fn)
+
+    def timed() -> None:
+        update()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+    start = time.perf_counter()
+    timed()
+    return timed, time.perf_counter() - start
+
+
+def update_rows(args: argparse.Namespace) -> list[dict]:
+    """Rows update/<variant> in s/update, ratios to update/plain."""
+    torch.set_num_threads(args.threads)
+    data = {k: v.to(args.device) for k, v in fake_batch(args.batch, args.length, args.image,
+                                                        args.action_dim).items()}
+    updates, first_call = {}, {}
+    for variant in args.variants:
+        updates[variant], first_call[variant] = _variant_update(variant, args, data)
+        print(f"  built {variant}: first call {first_call[variant]:.1f} s", file=sys.stderr, flush=True)
+    for _ in range(args.warmup - 1):
+        for fn in updates.values():
+            fn()
+    times = {v: [] for v in updates}
+    for i in range(args.repeats):
+        for variant, fn in updates.items():  # round-robin: a burst of load hits every variant alike
+            start = time.perf_counter()
+            fn()
+            times[variant].append(time.perf_counter() - start)
+        print(f"  repeat {i + 1}/{args.repeats}: " + ", ".join(f"{v} {t[-1]:.2f}s" for v, t in times.items()),
+              file=sys.stderr, flush=True)
+    rows = []
+    for variant, samples in times.items():
+        name = "update/" + variant.replace(":", "/")
+        base = None if variant == "plain" else "update/plain"
+        r = row(name, samples, "s/update", base, times.get("plain") if base else None)
+        r["updates_per_s"] = 1 / r["median"]
+        r["first_call_s"] = first_call[variant]
+        r.update(device=args.device, batch=f"{args.batch}x{args.length}", size=args.size, threads=args.threads)
+        rows.append(r)
+    return rows
+
+
+def env_rows(tasks: list[str], steps: int, repeats: int) -> list[dict]:
+    """bench_env's rows (env/<task> = natural background, ratio to clean)."""
+    import bench_env
+    return bench_env.run(tuple(tasks), steps=steps, repeats=repeats)
+
+
+def collect_rows(args: argparse.Namespace, counts: tuple[int, ...] = (1, 2), steps: int = 100) -> list[dict]:
+    """Agent frames/s (env frames incl. action repeat, policy acting) of btrl.collect.Collector per num_envs.
+
+    Rows collect/num_envs_<n>, ratio to num_envs_1; num_envs 1 steps in-process, more use worker processes.
+    """
+    from btrl.collect import Collector, env_factories, vector_env
+
+    torch.set_num_threads(args.threads)
+    agent = build_agent("btrl", args.size, args.image, args.action_dim, args.behavior).to(args.device)
+    action_repeat = 2
+    rates = {}
+    for n in counts:
+        fns = env_factories(n, seed=0, task=args.tasks[0], background="builtin", size=args.image,
+                            action_repeat=action_repeat)
+        collector = Collector(vector_env(fns), agent, args.device, seed=0)
+        for _ in range(5):  # warm-up: GL contexts, the first video frames
+            collector.step()
+        samples = []
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            for _ in range(steps // n):
+                collector.step()
+            samples.append((steps // n) * n * action_repeat / (time.perf_counter() - start))
+        collector.close()
+        rates[n] = samples
+    return [row(f"collect/num_envs_{n}", rates[n], "frames/s", None if n == counts[0] else
+                f"collect/num_envs_{counts[0]}", None if n == counts[0] else rates[counts[0]],
+                higher_is_better=True) for n in counts]
+
+
+def smoke_rows(device: str, steps: int | None = None) -> list[dict]:
+    """experiment=smoke in-process; seconds per 1000 env steps in collect / update / log (trainer methods timed)."""
+    from hydra import compose, initialize_config_dir
+
+    from btrl.train import build as build_run
+    from btrl.trainer import Trainer
+
+    overrides = ["experiment=smoke", f"device={device}"] + ([f"trainer.steps={steps}"] if steps else [])
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        cfg = compose("config", overrides=overrides)
+    spent = {"collect": 0.0, "update": 0.0, "log": 0.0}
+
+    def timing(phase: str, method: Callable) -> Callable:
+        def wrapper(self, *a, **kw):
+            start = time.perf_counter()
+            try:
+                return method(self, *a, **kw)
+            finally:
+                spent[phase] += time.perf_counter() - start
+        return wrapper
+
+    patched = {"_collect_step": "collect", "update": "update", "_log_update": "log"}
+    originals = {name: getattr(Trainer, name) for name in patched}
+    try:
+        for name, phase in patched.items():
+            setattr(Trainer, name, timing(phase, originals[name]))
+        with tempfile.TemporaryDirectory() as run_dir:
+            trainer, agent, train_env, eval_env, replay, loggers, _ = build_run(cfg, Path(run_dir))
+            trainer.set_seed(cfg.seed)
+            start = time.perf_counter()
+            try:
+                trainer.fit(agent, train_env, eval_env, replay, loggers, run_dir, cfg.env.action_repeat)
+            finally:
+                train_env.close()
+                eval_env.close()
+            wall = time.perf_counter() - start
+    finally:
+        for name, method in originals.items():
+            setattr(Trainer, name, method)
+    spent["update"] -= spent["log"]  # _log_update runs inside update()
+    per_k = 1000 / trainer.env_step
+    rows = [row(f"smoke/{phase}", [seconds * per_k], "s/1k_steps") for phase, seconds in spent.items()]
+    rows.append(row("smoke/other", [(wall - sum(spent.values())) * per_k], "s/1k_steps"))  # eval, checkpoints
+    return rows
+
+
+def _print_summary(rows: list[dict]) -> None:
+    """Ratios with their spread, and the goals of issue 6."""
+    for r in rows:
+        if r["name"].startswith("update/") and r["ratio"] is not None:
+            print(f"{r['name']:28s} ratio to plain: median {r['ratio']:.3f} "
+                  f"(min {r['ratio_min']:.3f}, max {r['ratio_max']:.3f}); {r['updates_per_s']:.3f} updates/s; "
+                  f"first call {r['first_call_s']:.1f} s")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes and few steps: a check that it runs")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS))
+    parser.add_argument("--parts", nargs="+", default=["update", "env", "collect", "smoke"],
+                        choices=["update", "env", "collect", "smoke"])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--warmup", type=int, default=1, help="untimed calls per variant (>= 1, the first)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--tasks", nargs="+", default=["cheetah_run"])
+    parser.add_argument("--env-steps", type=int, default=50)
+    parser.add_argument("--no-save", action="store_true", help="print only; leave results.json alone")
+    args = parser.parse_args(argv)
+    args.size, args.batch, args.length, args.image, args.action_dim, args.behavior = (
+        "dreamer_v1", 50, 50, 64, 6, None)
+    if args.quick:
+        args.size, args.batch, args.length, args.image = "tiny", 8, 10, 64
+        args.behavior = {"horizon": 5, "actor_units": 32, "actor_layers": 2, "critic_units": 32,
+                         "critic_layers": 2}
+        args.repeats, args.env_steps = min(args.repeats, 2), 20
+    return args
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    args = parse_args(argv)
+    rows: list[dict] = []
+    if "update" in args.parts:
+        rows += update_rows(args)
+    if "env" in args.parts:
+        rows += env_rows(args.tasks, args.env_steps, args.repeats)
+    if "collect" in args.parts:
+        rows += collect_rows(args, steps=20 if args.quick else 100)
+    if "smoke" in args.parts:
+        rows += smoke_rows(args.device if args.device != "cpu" else "cpu", 200 if args.quick else None)
+    print_table(rows)
+    _print_summary(rows)
+    if not args.no_save and not args.quick:
+        save_rows(rows)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+"""Collection from N environments at once: gymnasium vector envs, one batched `agent.act` per step.
+
+With `num_envs > 1` each env runs in its own worker process (`AsyncVectorEnv`), so rendering and physics of
+the N envs overlap with each other and with the policy's forward pass. Finished episodes come back in the
+replay's format (see `Collector.step`).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+
+from btrl.errors import ConfigError
+
+
+def env_factories(num_envs: int, seed: int = 0, **make_env_kwargs: Any) -> list[Callable[[], gymnasium.Env]]:
+    """`num_envs` picklable `btrl.envs.make_env` factories with seeds seed, seed+1, ..."""
+    from btrl.envs import make_env
+
+    if num_envs < 1:
+        raise ConfigError(f"num_envs must be a positive integer, got {num_envs}")
+    return [functools.partial(make_env, seed=seed + i, **make_env_kwargs) for i in range(num_envs)]
+
+
+def vector_env(env_fns: Sequence[Callable[[], gymnasium.Env]], asynchronous: bool | None = None,
+               context: str = "spawn") -> gymnasium.vector.VectorEnv:
+    """Vector env that resets a finished env within the same step (its last obs is in info['final_obs']).
+
+    asynchronous=None: worker processes when there are several envs. 'spawn' workers start clean, without
+    the parent's EGL context (a forked GL context is not safe to use).
+    """
+    asynchronous = len(env_fns) > 1 if asynchronous is None else asynchronous
+    if asynchronous:
+        return AsyncVectorEnv(env_fns, context=context, autoreset_mode=AutoresetMode.SAME_STEP)
+    return SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+class Collector:
+    """Steps a vector env with batched `agent.act` (or random actions) and assembles finished episodes."""
+
+    def __init__(self, envs: gymnasium.vector.VectorEnv, agent: torch.nn.Module, device: torch.device | str = "cpu",
+                 seed: int | None = None) -> None:
+        self.envs, self.agent, self.device = envs, agent, torch.device(device)
+        self.num_envs = envs.num_envs
+        space = envs.single_action_space
+        self.action_dim = int(space.shape[0])
+        self._low, self._high = space.low, space.high
+        self._rng = np.random.default_rng(seed)
+        obs, _ = envs.reset(seed=seed)  # (N, H, W, 3)
+        self._obs = obs
+        self._episodes = [self._new_episode(o) for o in obs]
+        self._state = agent.initial_state(self.num_envs, self.device)
+
+    def _new_episode(self, obs: np.ndarray) -> dict[str, list]:
+        return {"obs": [obs], "action": [np.zeros(self.action_dim, np.float32)], "reward": [0.0],
+                "is_first": [True], "is_terminal": [False]}
+
+    def _reset_state(self, done: np.ndarray) -> None:
+        """Zero the policy state of the envs that start a new episode (the agent's initial state is zeros)."""
+        keep = torch.as_tensor(~done, dtype=torch.float32, device=self.device)[:, None]  # (N, 1)
+        latent, prev_action = self._state
+        self._state = (latent._map(lambda x: x * keep), prev_action * keep)
+
+    def step(self, random_action: bool = False) -> list[dict[str, np.ndarray]]:
+        """One step of every env; returns the episodes that ended in it, in the replay's format.
+
+        Each episode: obs uint8 (L, H, W, 3); action float32 (L, A), the action that led to obs t (zeros at
+        t = 0); reward float32 (L,), 0 at t = 0; is_first, is_terminal bool (L,).
+        """
+        if random_action:
+            action = self._rng.uniform(self._low, self._high, (self.num_envs, self.action_dim)).astype(np.float32)
+        else:
+            obs_t = torch.as_tensor(self._obs, device=self.device)  # (N, H, W, 3) uint8
+            action_t, self._state = self.agent.act(obs_t, self._state, explore=True)
+            action = action_t.cpu().numpy().astype(np.float32)  # (N, A)
+        obs, reward, terminated, truncated, info = self.envs.step(action)
+        done = np.logical_or(terminated, truncated)
+        finished = []
+        for i in range(self.num_envs):
+            ep = self._episodes[i]
+            ep["obs"].append(info["final_obs"][i] if done[i] else obs[i])
+            ep["action"].append(action[i])
+            ep["reward"].append(float(reward[i]))
+            ep["is_first"].append(False)
+            ep["is_terminal"].append(bool(terminated[i]))
+            if done[i]:
+                finished.append(self._pack(ep))
+                self._episodes[i] = self._new_episode(obs[i])  # SAME_STEP: obs[i] is the new first obs
+        if done.any():
+            self._reset_state(done)
+        self._obs = obs
+        return finished
+
+    @staticmethod
+    def _pack(ep: dict[str, list]) -> dict[str, np.ndarray]:
+        return {"obs": np.stack(ep["obs"]).astype(np.uint8), "action": np.stack(ep["action"]).astype(np.float32),
+                "reward": np.asarray(ep["reward"], np.float32), "is_first": np.asarray(ep["is_first"], bool),
+                "is_terminal": np.asarray(ep["is_terminal"], bool)}
+
+    def close(self) -> None:
+        """Close the envs (and their worker processes)."""
+        self.envs.close()
