@@ -1,24 +1,27 @@
 # @package _global_
-# A small model that learns on two CPU cores in under an hour (`make learn-check` uses it on cartpole_swingup).
+# A small model that learns on two CPU cores in under an hour (`make learn-check`: cartpole_swingup).
+# Action repeat 4 (PlaNet's choice for most tasks) halves the renders and model steps per env step.
 defaults:
   - override /model: small
 
+env:
+  action_repeat: 4
 behavior:
   actor_units: 128
   actor_layers: 3
   critic_units: 128
   critic_layers: 2
 trainer:
-  steps: 100000
+  steps: 50000
   prefill: 5000
   train_every: 1000
-  train_ratio: 0.05
+  train_ratio: 0.05      # 50 updates per 1000 env steps
   batch_size: 16
   batch_length: 32
   log_every: 50
 callbacks:
   evaluate:
-    every: 10000
+    every: 5000
     episodes: 2
   checkpoint:
     every: 10000
