@@ -62,3 +62,14 @@ def test_resume_refuses_a_different_experiment(tmp_path):
     proc = train("experiment=smoke", f"resume={run_dir}", "objective=cvrl", check=False)
     assert proc.returncode != 0
     assert "objective" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_parallel_env_workers(tmp_path):
+    """trainer.num_envs=2: two worker processes, the same schedules in env frames."""
+    run_dir = tmp_path / "run"
+    train("experiment=smoke", "trainer.num_envs=2", f"hydra.run.dir={run_dir}")
+    ckpt = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    assert ckpt["counters"]["env_step"] == 400 and ckpt["counters"]["update_step"] == 8
+    assert len(list((run_dir / "episodes").glob("*.npz"))) == 4  # 2 envs × 200 env steps / 100 per episode
+    metrics = read_metrics(run_dir)
+    assert sorted(m["step"] for m in metrics if "eval/return" in m) == [200, 400]

@@ -9,3 +9,4 @@ batch_length: 50
 log_every: 100         # updates
 precision: "32"        # or bf16 (autocast)
 max_nonfinite: 10      # consecutive skipped updates before the run stops
+num_envs: 1            # parallel training envs (worker processes when > 1)

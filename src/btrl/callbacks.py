@@ -31,8 +31,8 @@ def _positive(name: str, value: Any) -> int:
 
 
 def crossed(trainer: Any, every: int) -> bool:
-    """True on the env step that reaches a multiple of `every` (steps advance by the action repeat)."""
-    return trainer.env_step % every < trainer.action_repeat
+    """True on the collection step that reaches a multiple of `every` (steps advance by action repeat × envs)."""
+    return trainer.env_step % every < trainer.frames_per_step
 
 
 class Evaluate:

@@ -51,7 +51,7 @@ class Collector:
         space = envs.single_action_space
         self.action_dim = int(space.shape[0])
         self._low, self._high = space.low, space.high
-        self._rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(seed)  # random actions; saved in checkpoints
         obs, _ = envs.reset(seed=seed)  # (N, H, W, 3)
         self._obs = obs
         self._episodes = [self._new_episode(o) for o in obs]
@@ -74,7 +74,7 @@ class Collector:
         t = 0); reward float32 (L,), 0 at t = 0; is_first, is_terminal bool (L,).
         """
         if random_action:
-            action = self._rng.uniform(self._low, self._high, (self.num_envs, self.action_dim)).astype(np.float32)
+            action = self.rng.uniform(self._low, self._high, (self.num_envs, self.action_dim)).astype(np.float32)
         else:
             obs_t = torch.as_tensor(self._obs, device=self.device)  # (N, H, W, 3) uint8
             action_t, self._state = self.agent.act(obs_t, self._state, explore=True)

@@ -52,6 +52,7 @@ def _instantiate(node: DictConfig, **kwargs):
 def build(cfg: DictConfig, run_dir: Path):
     """Environments, agent, replay, trainer and loggers for `cfg`; nothing has stepped yet."""
     from btrl.callbacks import load_checkpoint
+    from btrl.collect import env_factories, vector_env
     from btrl.envs import make_env
     from btrl.loggers import JsonlLogger, Loggers, TensorBoardLogger
     from btrl.replay import EpisodeReplay
@@ -65,10 +66,13 @@ def build(cfg: DictConfig, run_dir: Path):
     trainer = _instantiate(cfg.trainer, _partial_=True)(device=cfg.device, callbacks=callbacks)
     envs = []
     try:
-        envs.append(env("train", cfg.seed))
+        # Training envs as a vector env: one in this process, or trainer.num_envs worker processes.
+        envs.append(vector_env(env_factories(
+            cfg.trainer.num_envs, seed=cfg.seed, task=cfg.task.name, background=cfg.background.source,
+            split="train", mask=cfg.background.mask, grayscale=cfg.background.grayscale, **cfg.env)))
         envs.append(env("eval", cfg.seed + 10_000))
         train_env, eval_env = envs
-        action_dim = int(train_env.action_space.shape[0])
+        action_dim = int(train_env.single_action_space.shape[0])
         size = cfg.env.size
         world_model = _instantiate(cfg.model)(obs_shape=(3, size, size), action_dim=action_dim,
                                              objective=_instantiate(cfg.objective))

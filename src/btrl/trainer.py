@@ -47,10 +47,10 @@ class Trainer:
     def __init__(self, steps: int = 500_000, prefill: int = 5000, train_every: int = 1000,
                  train_ratio: float = 0.1, batch_size: int = 50, batch_length: int = 50,
                  log_every: int = 100, precision: str = "32", max_nonfinite: int = 10,
-                 device: str = "auto", callbacks: Iterable[Any] = ()):
+                 num_envs: int = 1, device: str = "auto", callbacks: Iterable[Any] = ()):
         for name, value in {"steps": steps, "train_every": train_every, "batch_size": batch_size,
                             "batch_length": batch_length, "log_every": log_every,
-                            "max_nonfinite": max_nonfinite}.items():
+                            "max_nonfinite": max_nonfinite, "num_envs": num_envs}.items():
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ConfigError(f"trainer.{name} must be a positive integer, got {value!r}")
         if not isinstance(prefill, int) or prefill < 0:
@@ -61,7 +61,7 @@ class Trainer:
             raise ConfigError(f"trainer.precision must be '32' or 'bf16', got {precision!r}")
         self.steps, self.prefill, self.train_every, self.train_ratio = steps, prefill, train_every, train_ratio
         self.batch_size, self.batch_length, self.log_every = batch_size, batch_length, log_every
-        self.precision, self.max_nonfinite = precision, max_nonfinite
+        self.precision, self.max_nonfinite, self.num_envs = precision, max_nonfinite, num_envs
         self.device = resolve_device(device)
         self.callbacks = list(callbacks)
         # Counters saved in checkpoints.
@@ -77,19 +77,26 @@ class Trainer:
         self.last_eval_return: float | None = None
         self.last_eval_frames: np.ndarray | None = None
         self.fps = 0.0
-        self._action_rng = np.random.default_rng(0)
+        self._seed = 0
 
     # ----------------------------------------------------------------------------------- the loop
-    def fit(self, agent: torch.nn.Module, train_env: Any, eval_env: Any, replay: Any, loggers: Any,
+    def fit(self, agent: torch.nn.Module, train_envs: Any, eval_env: Any, replay: Any, loggers: Any,
             run_dir: str | Path, action_repeat: int, checkpoint: dict | None = None) -> None:
-        """Train until `steps` env steps, a stop signal, or a fault; callbacks see every phase."""
-        self.agent, self.train_env, self.eval_env = agent.to(self.device), train_env, eval_env
+        """Train until `steps` env steps, a stop signal, or a fault; callbacks see every phase.
+
+        train_envs: a gymnasium vector env (`btrl.collect.vector_env`; one env runs in this process).
+        """
+        from btrl.collect import Collector
+
+        self.agent, self.eval_env = agent.to(self.device), eval_env
         self.replay, self.loggers, self.run_dir = replay, loggers, Path(run_dir)
         self.action_repeat = action_repeat
+        # Env frames per collection step: schedules test "crossed a multiple of N" against this.
+        self.frames_per_step = action_repeat * train_envs.num_envs
+        self.collector = Collector(train_envs, self.agent, self.device, seed=self._seed)
         self.optimizers = agent.configure_optimizers()
         if checkpoint is not None:
             self.load_state_dict(checkpoint)
-        self._reset_episode(first=checkpoint is None)
         self._call("on_fit_start")
         self._fps_clock = (time.perf_counter(), self.env_step)
         self.crashed = False
@@ -111,7 +118,7 @@ class Trainer:
         """Bursts of updates every `train_every` env steps, the first right after prefill."""
         if self.env_step < self.prefill or not self.replay.has_sequences(self.batch_length):
             return False
-        return self.env_step % self.train_every < self.action_repeat or self.update_step == 0
+        return self.env_step % self.train_every < self.frames_per_step or self.update_step == 0
 
     def _train_burst(self) -> None:
         # Updates owed so far: train_ratio per env step since prefill, plus one burst to start with
@@ -123,63 +130,31 @@ class Trainer:
                 return
 
     # ------------------------------------------------------------------------------- collection
-    def _reset_episode(self, first: bool = False) -> None:
-        seed = self._env_seed if first else None
-        obs, _ = self.train_env.reset(seed=seed)
-        action_dim = self.train_env.action_space.shape[0]
-        self._episode = {"obs": [obs], "action": [np.zeros(action_dim, np.float32)], "reward": [0.0],
-                         "is_first": [True], "is_terminal": [False]}
-        self._episode_return = 0.0
-        self._policy_state = self.agent.initial_state(1, self.device)
-
-    _env_seed: int | None = None
-
     def set_seed(self, seed: int) -> None:
         """Seed python, numpy, torch, random actions and the environments' first reset."""
         seed_everything(seed)
-        self._env_seed = seed
-        self._action_rng = np.random.default_rng(seed)
+        self._seed = seed
 
     def _collect_step(self, random_action: bool) -> None:
-        obs = self._episode["obs"][-1]
-        if random_action:
-            low, high = self.train_env.action_space.low, self.train_env.action_space.high
-            action = self._action_rng.uniform(low, high).astype(np.float32)
-        else:
-            obs_t = torch.as_tensor(obs, device=self.device)[None]  # (1, H, W, 3) uint8
-            action_t, self._policy_state = self.agent.act(obs_t, self._policy_state, explore=True)
-            action = action_t[0].cpu().numpy().astype(np.float32)
-        obs, reward, terminated, truncated, _ = self.train_env.step(action)
-        self.env_step += self.action_repeat
-        ep = self._episode
-        ep["obs"].append(obs)
-        ep["action"].append(action)
-        ep["reward"].append(float(reward))
-        ep["is_first"].append(False)
-        ep["is_terminal"].append(bool(terminated))
-        self._episode_return += float(reward)
-        if terminated or truncated:
-            self._finish_episode()
+        """One step of every training env (uniform random actions during prefill)."""
+        finished = self.collector.step(random_action=random_action)
+        self.env_step += self.frames_per_step
+        for episode in finished:
+            self._finish_episode(episode)
 
-    def _finish_episode(self) -> None:
-        ep = self._episode
-        episode = {"obs": np.stack(ep["obs"]).astype(np.uint8),
-                   "action": np.stack(ep["action"]).astype(np.float32),
-                   "reward": np.asarray(ep["reward"], np.float32),
-                   "is_first": np.asarray(ep["is_first"], bool),
-                   "is_terminal": np.asarray(ep["is_terminal"], bool)}
+    def _finish_episode(self, episode: dict[str, np.ndarray]) -> None:
         self.replay.add_episode(episode)
         self.episodes += 1
-        self.last_train_return = self._episode_return
+        self.last_train_return = float(episode["reward"].sum())
         now = time.perf_counter()
         start_time, start_step = self._fps_clock
         self.fps = (self.env_step - start_step) / max(now - start_time, 1e-9)
         self._fps_clock = (now, self.env_step)
-        self.loggers.log_scalars({"train/return": self._episode_return, "train/length": len(ep["reward"]) - 1,
+        self.loggers.log_scalars({"train/return": self.last_train_return,
+                                  "train/length": len(episode["reward"]) - 1,
                                   "train/episodes": self.episodes, "env/fps": self.fps,
                                   "replay/frames": self.replay.num_frames}, self.env_step)
         self._call("on_episode_end")
-        self._reset_episode()
 
     # ---------------------------------------------------------------------------------- updates
     def _batch_to_device(self, batch: dict[str, np.ndarray]) -> dict[str, Tensor]:
@@ -275,7 +250,7 @@ class Trainer:
             "counters": {"env_step": self.env_step, "update_step": self.update_step, "episodes": self.episodes,
                          "skipped_updates": self.skipped_updates},
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
-                    "torch": torch.get_rng_state(), "action": self._action_rng.bit_generator.state,
+                    "torch": torch.get_rng_state(), "action": self.collector.rng.bit_generator.state,
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
         }
 
@@ -291,7 +266,7 @@ class Trainer:
         random.setstate(rng["python"])
         np.random.set_state(rng["numpy"])
         torch.set_rng_state(rng["torch"])
-        self._action_rng.bit_generator.state = rng["action"]
+        self.collector.rng.bit_generator.state = rng["action"]
         if rng.get("cuda") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(rng["cuda"])
 
