@@ -191,7 +191,8 @@ def test_crashed_run_with_truncated_last_line(tmp_path):
 def test_resumed_run_keeps_last_occurrence(tmp_path):
     run = write_run(tmp_path / "run", steps=[1000, 2000, 3000], eval_every=1)
     with open(run / "metrics.jsonl", "a") as f:  # resumed from the checkpoint at step 2000
-        f.writelines(json.dumps({"step": step, "time": 5.0, "eval/return": value}) + "\n" for step, value in [(3000, 777.0), (4000, 888.0)])
+        repeated = [(3000, 777.0), (4000, 888.0)]
+        f.writelines(json.dumps({"step": step, "time": 5.0, "eval/return": value}) + "\n" for step, value in repeated)
     df = load_runs(run)
     assert not df.duplicated(["run", "step", "tag"]).any()
     returns = eval_returns(df).set_index("step")["return"]
