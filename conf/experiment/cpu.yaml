@@ -1,11 +1,8 @@
 # @package _global_
 # A small model that learns on two CPU cores in under an hour (`make learn-check`: cartpole_swingup).
-# Action repeat 4 (PlaNet's choice for most tasks) halves the renders and model steps per env step.
 defaults:
   - override /model: small
 
-env:
-  action_repeat: 4
 behavior:
   actor_units: 128
   actor_layers: 3
