@@ -9,6 +9,8 @@ misses the goal.
 
   python benchmarks/learn_check.py                                    # the real check
   python benchmarks/learn_check.py --experiment smoke --steps 400     # seconds: does the script work
+  python benchmarks/learn_check.py --parallel --steps 40000           # both at once, one core each
+  python benchmarks/learn_check.py --no-train                         # score and plot existing runs
 """
 
 from __future__ import annotations
@@ -29,18 +31,37 @@ ROOT = Path(__file__).resolve().parents[1]
 TASK, BACKGROUND, GOAL, LAST_EVALS = "cartpole_swingup", "builtin", 3.0, 2
 
 
-def train(objective: str, run_dir: Path, args: argparse.Namespace) -> float:
-    """One run through `python -m btrl.train`, fresh (an old run directory is removed); returns seconds."""
-    if run_dir.exists():
-        shutil.rmtree(run_dir)  # a leftover replay or checkpoint would turn this into a resume
-    command = [sys.executable, "-m", "btrl.train", f"experiment={args.experiment}", f"objective={objective}",
-               f"task={TASK}", f"background={BACKGROUND}", f"hydra.run.dir={run_dir}"]
-    command += [f"trainer.steps={args.steps}"] if args.steps else []
-    command += args.extra
-    print("$", " ".join(command), flush=True)
-    start = time.perf_counter()
-    subprocess.run(command, cwd=ROOT, check=True, env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
-    return time.perf_counter() - start
+def train(run_dirs: dict[str, Path], args: argparse.Namespace) -> dict[str, float]:
+    """Fresh runs through `python -m btrl.train` (old run directories are removed); seconds per objective.
+
+    One after another with every core each, or with --parallel all at once, each with its share of the cores.
+    """
+    threads = max(1, (os.cpu_count() or 1) // len(run_dirs)) if args.parallel else None
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    if threads:
+        env["OMP_NUM_THREADS"] = str(threads)
+    jobs = {}
+    for objective, run_dir in run_dirs.items():
+        if run_dir.exists():
+            shutil.rmtree(run_dir)  # a leftover replay or checkpoint would turn this into a resume
+        command = [sys.executable, "-m", "btrl.train", f"experiment={args.experiment}", f"objective={objective}",
+                   f"task={TASK}", f"background={BACKGROUND}", f"hydra.run.dir={run_dir}"]
+        command += [f"trainer.steps={args.steps}"] if args.steps else []
+        command += args.extra
+        print("$", " ".join(command), flush=True)
+        start = time.perf_counter()
+        proc = subprocess.Popen(command, cwd=ROOT, env=env)
+        jobs[objective] = (proc, start)
+        if not args.parallel:
+            jobs[objective] = (proc.wait(), time.perf_counter() - start)
+    seconds = {}
+    for objective, (proc, start) in jobs.items():
+        if args.parallel:
+            proc, start = proc.wait(), time.perf_counter() - start
+        if proc != 0:
+            raise SystemExit(f"learn_check: the {objective} run failed (exit {proc})")
+        seconds[objective] = start
+    return seconds
 
 
 def random_returns(cfg: DictConfig, episodes: int) -> list[float]:
@@ -63,6 +84,12 @@ def random_returns(cfg: DictConfig, episodes: int) -> list[float]:
     finally:
         env.close()
     return returns
+
+
+def run_config_time(run_dir: Path) -> float:
+    """Seconds the run's metrics file spans (for runs trained earlier)."""
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return json.loads(lines[-1])["time"] if lines else 0.0
 
 
 def run_config(run_dir: Path) -> DictConfig:
@@ -106,13 +133,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "learn_check")
     parser.add_argument("--experiment", default="cpu", help="experiment config (smoke: a quick dry run)")
     parser.add_argument("--random-episodes", type=int, default=5)
+    parser.add_argument("--parallel", action="store_true",
+                        help="train the objectives at once, each with cores / objectives threads")
+    parser.add_argument("--no-train", action="store_true", help="only score and plot existing runs in --out")
     parser.add_argument("--extra", nargs="*", default=[], metavar="OVERRIDE", help="more btrl-train overrides")
     args = parser.parse_args(argv)
 
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     run_dirs = {objective: out / objective for objective in args.objectives}
-    seconds = {objective: train(objective, run_dir, args) for objective, run_dir in run_dirs.items()}
+    if args.no_train:
+        seconds = {objective: float(run_config_time(d)) for objective, d in run_dirs.items()}
+    else:
+        seconds = train(run_dirs, args)
     configs = [run_config(d) for d in run_dirs.values()]
     assert all(c.env == configs[0].env and c.background == configs[0].background for c in configs)
     random = random_returns(configs[0], args.random_episodes)
