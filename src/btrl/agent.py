@@ -77,9 +77,8 @@ class Agent(nn.Module):
 
     def initial_state(self, batch_size: int, device: torch.device) -> tuple:
         """Recurrent state of the policy before an episode's first observation."""
-        rssm = self.world_model.rssm
-        action_dim = self.behavior.actor.net[-1].out_features // 2
-        return rssm.initial(batch_size, device=device), torch.zeros(batch_size, action_dim, device=device)
+        zeros = torch.zeros(batch_size, self.world_model.action_dim, device=device)
+        return self.world_model.rssm.initial(batch_size, device=device), zeros
 
     @torch.no_grad()
     def act(self, obs: Tensor, state: tuple, explore: bool) -> tuple[Tensor, tuple]:

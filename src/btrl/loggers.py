@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 from torch.utils.tensorboard import SummaryWriter
 
+from btrl.utils.io import atomic_write_bytes
+
 
 def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
@@ -40,9 +42,8 @@ class JsonlLogger:
                     kept.append(line)
             except (ValueError, KeyError, TypeError):
                 continue  # a torn last line from a killed run
-        tmp = self.path.with_suffix(".jsonl.tmp")
-        tmp.write_text("".join(k + "\n" for k in kept))
-        tmp.replace(self.path)
+        # The same crash-safe write as episodes and checkpoints: a kill here leaves the old file whole.
+        atomic_write_bytes(self.path, "".join(k + "\n" for k in kept).encode())
         if kept:
             self.start = time.time() - json.loads(kept[-1]).get("time", 0.0)
 

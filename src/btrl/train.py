@@ -57,9 +57,8 @@ def build(cfg: DictConfig, run_dir: Path):
     from btrl.loggers import JsonlLogger, Loggers, TensorBoardLogger
     from btrl.replay import EpisodeReplay
 
-    def env(split: str, seed: int):
-        return make_env(task=cfg.task.name, background=cfg.background.source, split=split, seed=seed,
-                        mask=cfg.background.mask, grayscale=cfg.background.grayscale, **cfg.env)
+    env_kwargs = dict(task=cfg.task.name, background=cfg.background.source, mask=cfg.background.mask,
+                      grayscale=cfg.background.grayscale, **cfg.env)
 
     # The parts that need no simulator first, so their bad input fails before an EGL context exists.
     callbacks = [_instantiate(c) for c in cfg.callbacks.values() if c is not None]
@@ -67,10 +66,8 @@ def build(cfg: DictConfig, run_dir: Path):
     envs = []
     try:
         # Training envs as a vector env: one in this process, or trainer.num_envs worker processes.
-        envs.append(vector_env(env_factories(
-            cfg.trainer.num_envs, seed=cfg.seed, task=cfg.task.name, background=cfg.background.source,
-            split="train", mask=cfg.background.mask, grayscale=cfg.background.grayscale, **cfg.env)))
-        envs.append(env("eval", cfg.seed + 10_000))
+        envs.append(vector_env(env_factories(cfg.trainer.num_envs, seed=cfg.seed, split="train", **env_kwargs)))
+        envs.append(make_env(split="eval", seed=cfg.seed + 10_000, **env_kwargs))
         train_env, eval_env = envs
         action_dim = int(train_env.single_action_space.shape[0])
         size = cfg.env.size
