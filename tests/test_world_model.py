@@ -117,6 +117,18 @@ def test_open_loop_prediction_video() -> None:
     assert WorldModel((32, 32, 3), 2, OBJECTIVES["cvrl"], **TINY).open_loop_prediction(make_batch()) is None
 
 
+@pytest.mark.parametrize("size", [64, 32])
+def test_decoder_first_layer_as_matmul_equals_the_transposed_conv(size: int) -> None:
+    torch.manual_seed(0)
+    decoder = ConvDecoder(10, 4, size=size)
+    for p in decoder.parameters():  # nonzero biases too, so the bias placement is checked
+        torch.nn.init.normal_(p, std=0.3)
+    feat = torch.randn(6, 10)
+    x = decoder.fc(feat)
+    reference = decoder.net(x.reshape(6, -1, 1, 1).contiguous())  # every layer as a module call, NCHW
+    torch.testing.assert_close(decoder(feat), reference, rtol=1e-5, atol=1e-5)
+
+
 def test_networks_sizes_64_and_32_px() -> None:
     assert ConvEncoder(32).out_dim == 1024  # Dreamer v1
     assert ConvEncoder(32)(torch.zeros(2, 5, 3, 64, 64)).shape == (2, 5, 1024)
