@@ -53,7 +53,7 @@ def test_frozen_restores_requires_grad():
     assert net.weight.requires_grad and not net.bias.requires_grad
 
 
-def _tiny_agent():
+def _tiny_agent(**behavior_kwargs):
     from btrl.agent import Agent
     from btrl.objectives.barlow import BarlowTwinsObjective
     from btrl.world_model import WorldModel
@@ -63,7 +63,7 @@ def _tiny_agent():
     world_model = WorldModel(obs_shape=(3, 64, 64), action_dim=2, objective=objective, cnn_depth=4,
                              deter=16, stoch=8, hidden=16, reward_units=16)
     behavior = ActorCritic(world_model.rssm.feat_dim, 2, horizon=4, actor_units=16, actor_layers=2,
-                           critic_units=16, critic_layers=2)
+                           critic_units=16, critic_layers=2, **behavior_kwargs)
     return Agent(world_model, behavior)
 
 
@@ -115,3 +115,45 @@ def test_act_modes():
     a_expl, _ = agent.act(obs, state, explore=True)
     assert a_eval.shape == (2, 2) and torch.equal(a_eval, a_eval2)
     assert a_expl.abs().max() <= 1.0 and not torch.equal(a_eval, a_expl)
+
+
+def test_sample_entropy_is_minus_log_prob_of_the_drawn_action():
+    from torch.distributions import Normal, TanhTransform
+
+    agent = _tiny_agent()
+    actor = agent.behavior.actor
+    g = torch.Generator().manual_seed(4)
+    feat, noise = torch.randn(7, agent.world_model.rssm.feat_dim, generator=g), torch.randn(7, 2, generator=g)
+    mean, std = actor._mean_std(feat)
+    x = mean + noise * std
+    expected = -(Normal(mean, std).log_prob(x) - TanhTransform().log_abs_det_jacobian(x, torch.tanh(x))).sum(-1)
+    torch.testing.assert_close(actor.sample_entropy(feat, noise), expected, rtol=1e-5, atol=1e-5)
+    # The same draw through the distribution object gives the same action.
+    torch.testing.assert_close(actor.rsample(feat, noise), torch.tanh(x))
+
+
+@pytest.mark.parametrize("bad", [-1e-3])
+def test_negative_actor_entropy_is_refused(bad):
+    from btrl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="actor_entropy"):
+        ActorCritic(8, 2, actor_entropy=bad)
+
+
+def test_entropy_bonus_pulls_a_saturated_actor_back():
+    """Near saturation the return's gradient through tanh is ~0; the bonus must push the mean toward 0 and std up."""
+    grads = {}
+    for coef in (0.0, 1e-2):
+        agent = _tiny_agent(actor_entropy=coef)
+        last = agent.behavior.actor.net[-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias[:2] = 5.0    # mean = 5·tanh(1) ≈ 3.8 -> actions ≈ 0.999
+            last.bias[2:] = -5.0   # small std
+        losses, metrics = agent.training_step(_batch())
+        assert ("actor/entropy" in metrics) == (coef > 0)
+        losses["actor"].backward()
+        grads[coef] = last.bias.grad.clone()
+    bonus = grads[1e-2] - grads[0.0]  # the entropy term's own gradient
+    assert torch.all(bonus[:2] > 0), bonus  # descent lowers the mean, out of saturation
+    assert torch.all(bonus[2:] < 0), bonus  # descent widens the policy

@@ -11,3 +11,6 @@ critic_layers: 3
 init_std: 5.0
 min_std: 1.0e-4
 mean_scale: 5.0
+# Entropy bonus on the actor (0 = Dreamer v1). experiment=cpu sets one: without it, small fast runs
+# often freeze into a saturated constant action (see ActorCritic.sample_entropy).
+actor_entropy: 0.0

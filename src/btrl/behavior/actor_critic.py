@@ -96,6 +96,20 @@ class Actor(nn.Module):
         mean, std = self._mean_std(feat)
         return torch.tanh(mean + noise * std)
 
+    def sample_entropy(self, feat: Tensor, noise: Tensor) -> Tensor:
+        """One-sample estimate −log π(a|s) (...,) of the policy's entropy at the action drawn with `noise` (..., A).
+
+        Entropy of a tanh-Normal has no closed form; −log π of a sample is unbiased. Its log|det| part,
+        −log(1 − tanh²(x)), grows without bound as tanh saturates, so an entropy bonus keeps pulling a
+        saturated policy back (its gradient −2·tanh(x) never vanishes), where the return's gradient is ~0.
+        """
+        mean, std = self._mean_std(feat)
+        pre_tanh = mean + noise * std  # (..., A)
+        # log(1 − tanh²(x)) = 2 (log 2 − x − softplus(−2x)), stable for large |x|.
+        log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+        log_prob = -0.5 * noise.pow(2) - std.log() - 0.5 * math.log(2 * math.pi) - log_det
+        return -log_prob.sum(-1)
+
     def mode(self, feat: Tensor) -> Tensor:
         """The deterministic action used for evaluation: tanh of the Normal's mean."""
         mean, _ = self.net(feat).chunk(2, dim=-1)
@@ -120,13 +134,19 @@ class ActorCritic(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, horizon: int = 15, gamma: float = 0.99,
                  lambda_: float = 0.95, actor_units: int = 400, actor_layers: int = 4,
                  critic_units: int = 400, critic_layers: int = 3, init_std: float = 5.0,
-                 min_std: float = 1e-4, mean_scale: float = 5.0, compile: bool = False):
+                 min_std: float = 1e-4, mean_scale: float = 5.0, actor_entropy: float = 0.0,
+                 compile: bool = False):
         super().__init__()
         if horizon < 1:
             raise ConfigError(f"behavior.horizon must be a positive integer, got {horizon}")
         if not 0.0 <= gamma <= 1.0 or not 0.0 <= lambda_ <= 1.0:
             raise ConfigError(f"behavior.gamma and behavior.lambda_ must lie in [0, 1], got {gamma}, {lambda_}")
+        if actor_entropy < 0:
+            raise ConfigError(f"behavior.actor_entropy must be >= 0, got {actor_entropy}")
         self.horizon, self.gamma, self.lambda_ = horizon, gamma, lambda_
+        # 0 is Dreamer v1. A small bonus (DreamerV2 uses one) stops the tanh policy from saturating into a
+        # constant action, an absorbing state where the return's gradient vanishes (see sample_entropy).
+        self.actor_entropy = actor_entropy
         self.actor = Actor(feat_dim, action_dim, actor_units, actor_layers, init_std, min_std, mean_scale)
         self.critic = Critic(feat_dim, critic_units, critic_layers)
         self.action_dim = action_dim
@@ -143,10 +163,14 @@ class ActorCritic(nn.Module):
         prior = rssm._prior(stoch, deter, rssm._project_action(action), state_noise)
         return prior.feat, prior.stoch, prior.deter
 
-    def imagine(self, rssm: nn.Module, start: RSSMState) -> Tensor:
-        """Features (H+1, N, F) of a rollout from start (N, ...): rssm.imagine with this actor, fused per step."""
+    def imagine(self, rssm: nn.Module, start: RSSMState) -> tuple[Tensor, Tensor]:
+        """A rollout from start (N, ...): rssm.imagine with this actor, fused per step.
+
+        Returns features (H+1, N, F) and the standard-normal draws (H, N, A) behind the actions taken from
+        feat[:-1].
+        """
         feat, stoch, deter = start.feat, start.stoch, start.deter
-        feats = [feat]
+        feats, noises = [feat], []
         for _ in range(self.horizon):
             # Drawn outside the (possibly compiled) step, in the order actor(f).rsample() and img_step draw.
             # float32 also under bf16 autocast, so a bf16 run samples what a float32 run samples.
@@ -154,7 +178,8 @@ class ActorCritic(nn.Module):
             state_noise = torch.randn_like(stoch, dtype=torch.float32)
             feat, stoch, deter = self._step(rssm, feat, stoch, deter, action_noise, state_noise)
             feats.append(feat)
-        return torch.stack(feats, 0)
+            noises.append(action_noise)
+        return torch.stack(feats, 0), torch.stack(noises, 0)
 
     def loss(self, world_model: nn.Module, start: "RSSMState") -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """Actor and critic losses from rollouts that start at `start` (any leading dims, detached here)."""
@@ -162,7 +187,7 @@ class ActorCritic(nn.Module):
         with frozen(world_model, self.critic):
             # Actions are reparameterised samples, so the return's gradient reaches the actor through the
             # frozen dynamics, reward head and critic.
-            feat = self.imagine(world_model.rssm, start)  # (H+1, N, F)
+            feat, action_noise = self.imagine(world_model.rssm, start)  # (H+1, N, F), (H, N, A)
             reward = world_model.reward(feat[1:])  # (H, N)
             value = self.critic(feat[1:])  # (H, N)
         discount = torch.full_like(reward, self.gamma)
@@ -170,13 +195,20 @@ class ActorCritic(nn.Module):
         # Later steps of a rollout count less, as they would in the real discounted return.
         weight = torch.cumprod(torch.cat([torch.ones_like(discount[:1]), discount[:-1]]), 0).detach()
         actor_loss = -(weight * returns).mean()
+        metrics = {}
+        if self.actor_entropy > 0:
+            # The policy at each imagined state, with the rollout's own draws; states detached so the bonus
+            # shapes only the action distribution there, not the path that led to it (as DreamerV2 does).
+            entropy = self.actor.sample_entropy(feat[:-1].detach(), action_noise)  # (H, N)
+            actor_loss = actor_loss - self.actor_entropy * (weight * entropy).mean()
+            metrics["actor/entropy"] = entropy.detach().mean()
         value_pred = self.critic(feat[:-1].detach())  # (H, N): v(s_t) for the state each return starts from
         critic_loss = 0.5 * (weight * (value_pred - returns.detach()) ** 2).mean()
-        metrics = {
+        metrics.update({
             "actor/imagined_return": returns.detach().mean(),
             "actor/imagined_reward": reward.detach().mean(),
             "critic/value": value_pred.detach().mean(),
-        }
+        })
         return actor_loss, critic_loss, metrics
 
     @torch.no_grad()
