@@ -11,6 +11,6 @@ critic_layers: 3
 init_std: 5.0
 min_std: 1.0e-4
 mean_scale: 5.0
-# Entropy bonus on the actor (0 = Dreamer v1). experiment=cpu sets one: without it, small fast runs
-# often freeze into a saturated constant action (see ActorCritic.sample_entropy).
+# Entropy bonus on the actor (0 = Dreamer v1). A knob against the tanh policy saturating into a constant
+# action (see ActorCritic.sample_entropy); 1e-3 and 1e-2 did not lift experiment=cpu off that plateau.
 actor_entropy: 0.0

@@ -16,6 +16,7 @@ trainer:
   batch_size: 16
   batch_length: 32
   log_every: 50
+  precision: bf16        # autocast: 1.4-1.5x faster small-size updates on this CPU (AMX); see the README
 callbacks:
   evaluate:
     every: 5000

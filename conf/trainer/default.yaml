@@ -4,6 +4,7 @@ steps: 500000
 prefill: 5000
 train_every: 1000      # env steps between bursts of updates
 train_ratio: 0.1       # updates per env step: 100 updates per 1000 env steps
+pretrain: 0            # extra updates on the prefill data before the policy first collects
 batch_size: 50
 batch_length: 50
 log_every: 100         # updates

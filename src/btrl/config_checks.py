@@ -26,9 +26,9 @@ POSITIVE_INTS = [
     "trainer.steps", "trainer.train_every", "trainer.batch_size", "trainer.batch_length",
     "trainer.log_every", "trainer.max_nonfinite", "replay.capacity_frames",
 ]
-NON_NEGATIVE_INTS = ["objective.proj_layers", "trainer.prefill"]
+NON_NEGATIVE_INTS = ["objective.proj_layers", "trainer.prefill", "trainer.pretrain"]
 NON_NEGATIVE = ["objective.weight", "objective.lambd", "model.free_nats", "model.kl_scale",
-                "model.reward_scale", "agent.expl_noise"]
+                "model.reward_scale", "agent.expl_noise", "behavior.actor_entropy"]
 POSITIVE = ["agent.model_lr", "agent.actor_lr", "agent.critic_lr", "agent.grad_clip", "trainer.train_ratio",
             "model.min_std", "behavior.init_std", "behavior.min_std", "behavior.mean_scale", "env.cache_mb"]
 UNIT_INTERVAL = ["behavior.gamma", "behavior.lambda_"]

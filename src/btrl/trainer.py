@@ -45,7 +45,7 @@ class Trainer:
     """Collects experience, updates the agent on replayed sequences, and drives the callbacks."""
 
     def __init__(self, steps: int = 500_000, prefill: int = 5000, train_every: int = 1000,
-                 train_ratio: float = 0.1, batch_size: int = 50, batch_length: int = 50,
+                 train_ratio: float = 0.1, pretrain: int = 0, batch_size: int = 50, batch_length: int = 50,
                  log_every: int = 100, precision: str = "32", max_nonfinite: int = 10,
                  num_envs: int = 1, device: str = "auto", callbacks: Iterable[Any] = ()):
         for name, value in {"steps": steps, "train_every": train_every, "batch_size": batch_size,
@@ -53,13 +53,15 @@ class Trainer:
                             "max_nonfinite": max_nonfinite, "num_envs": num_envs}.items():
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ConfigError(f"trainer.{name} must be a positive integer, got {value!r}")
-        if not isinstance(prefill, int) or prefill < 0:
-            raise ConfigError(f"trainer.prefill must be a non-negative integer, got {prefill!r}")
+        for name, value in {"prefill": prefill, "pretrain": pretrain}.items():
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ConfigError(f"trainer.{name} must be a non-negative integer, got {value!r}")
         if not train_ratio > 0:
             raise ConfigError(f"trainer.train_ratio must be positive, got {train_ratio!r}")
         if precision not in ("32", "bf16"):
             raise ConfigError(f"trainer.precision must be '32' or 'bf16', got {precision!r}")
         self.steps, self.prefill, self.train_every, self.train_ratio = steps, prefill, train_every, train_ratio
+        self.pretrain = pretrain
         self.batch_size, self.batch_length, self.log_every = batch_size, batch_length, log_every
         self.precision, self.max_nonfinite, self.num_envs = precision, max_nonfinite, num_envs
         self.device = resolve_device(device)
@@ -121,9 +123,10 @@ class Trainer:
         return self.env_step % self.train_every < self.frames_per_step or self.update_step == 0
 
     def _train_burst(self) -> None:
-        # Updates owed so far: train_ratio per env step since prefill, plus one burst to start with
-        # (Dreamer's pretraining), so a resumed run owes exactly what it would have.
-        owed = math.floor(self.train_ratio * (self.env_step - self.prefill + self.train_every))
+        # Updates owed so far: train_ratio per env step since prefill, plus one burst to start with and
+        # `pretrain` more (DreamerV2's pretraining on the prefill data, before the policy collects), so a
+        # resumed run owes exactly what it would have.
+        owed = math.floor(self.train_ratio * (self.env_step - self.prefill + self.train_every)) + self.pretrain
         for _ in range(max(0, owed - self.update_step)):
             self.update()
             if self.should_stop:
