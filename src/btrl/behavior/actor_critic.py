@@ -100,8 +100,8 @@ class Actor(nn.Module):
         """One-sample estimate −log π(a|s) (...,) of the policy's entropy at the action drawn with `noise` (..., A).
 
         Entropy of a tanh-Normal has no closed form; −log π of a sample is unbiased. Its log|det| part,
-        −log(1 − tanh²(x)), grows without bound as tanh saturates, so an entropy bonus keeps pulling a
-        saturated policy back (its gradient −2·tanh(x) never vanishes), where the return's gradient is ~0.
+        −log(1 − tanh²(x)), grows without bound as tanh saturates: its gradient in the pre-tanh sample x,
+        −2·tanh(x), does not vanish where the return's does (the bounded mean's own tanh still can).
         """
         mean, std = self._mean_std(feat)
         pre_tanh = mean + noise * std  # (..., A)
@@ -144,8 +144,9 @@ class ActorCritic(nn.Module):
         if actor_entropy < 0:
             raise ConfigError(f"behavior.actor_entropy must be >= 0, got {actor_entropy}")
         self.horizon, self.gamma, self.lambda_ = horizon, gamma, lambda_
-        # 0 is Dreamer v1. A small bonus (DreamerV2 uses one) stops the tanh policy from saturating into a
-        # constant action, an absorbing state where the return's gradient vanishes (see sample_entropy).
+        # 0 is Dreamer v1. A small bonus (DreamerV2 uses one) counters the tanh policy's drift into a
+        # saturated constant action, where the return's gradient vanishes (see sample_entropy). On its own it
+        # did not lift experiment=cpu off cartpole's constant-action plateau (README, learn check).
         self.actor_entropy = actor_entropy
         self.actor = Actor(feat_dim, action_dim, actor_units, actor_layers, init_std, min_std, mean_scale)
         self.critic = Critic(feat_dim, critic_units, critic_layers)
