@@ -38,6 +38,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--head", default="posterior", choices=["posterior", "embed"],
                         help="the world model's own reward head on posterior features, or a new one on the embedding")
     parser.add_argument("--reward-only", action="store_true", help="train on the reward loss alone (no objective, KL)")
+    parser.add_argument("--reward-scale", type=float, default=None, help="model.reward_scale (default: the config's)")
+    parser.add_argument("--scale", action="append", default=[], metavar="TERM=X",
+                        help="set a world-model loss scale, e.g. --scale kl=0 --scale objective=0")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -47,11 +50,18 @@ def main(argv: list[str] | None = None) -> None:
     replay.load()
     action_dim = int(replay.sample(1, 1)["action"].shape[-1])
     wm = build_agent(args.objective, args.size, 64, action_dim).world_model
+    if args.reward_scale is not None:
+        wm.scales["reward"] = args.reward_scale
+    for item in args.scale:
+        term, value = item.split("=")
+        if term not in wm.scales:
+            parser.error(f"--scale: no loss term {term!r}; terms: {sorted(wm.scales)}")
+        wm.scales[term] = float(value)
     head = MLP(wm.encoder.out_dim, 1, 200, 2) if args.head == "embed" else None
     params = list(wm.parameters()) + (list(head.parameters()) if head is not None else [])
     optimizer = torch.optim.Adam(params, lr=6e-4, eps=1e-7)
     print(f"{replay}; {args.objective}/{args.size}, batch {args.batch} x {args.length}, head {args.head}"
-          + (", reward loss only" if args.reward_only else ""))
+          + (", reward loss only" if args.reward_only else f", scales {wm.scales}"))
     print(f"{'update':>7} {'s':>6} {'reward MAE':>11} {'batch-mean MAE':>15}")
     start = time.perf_counter()
     for update in range(args.updates + 1):
