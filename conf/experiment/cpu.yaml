@@ -1,5 +1,6 @@
 # @package _global_
-# A small model that learns on two CPU cores in under an hour (`make learn-check`: cartpole_swingup).
+# A small model sized for two CPU cores: 50k env steps in about an hour (`make learn-check`: cartpole_swingup;
+# its goal of 3x random is not reached yet, see the README).
 defaults:
   - override /model: small
 
