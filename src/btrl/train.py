@@ -107,8 +107,8 @@ def run(cfg: DictConfig) -> Path:
         _resume_config(run_dir, cfg)
     check_disk_space(cfg, run_dir)
     if not torch.cuda.is_available() and cfg.device == "auto" and cfg.model.deter >= 200:
-        print("btrl: no GPU found; a full-size run wants one. For a run that learns on a CPU in under an "
-              "hour, add experiment=cpu.", file=sys.stderr)
+        print("btrl: no GPU found; a full-size run wants one. For a small model sized for a CPU (about an "
+              "hour), add experiment=cpu.", file=sys.stderr)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "run.json").write_text(json.dumps({
         "objective": HydraConfig.get().runtime.choices.get("objective"), "task": cfg.task.name,
