@@ -132,12 +132,11 @@ def test_sample_entropy_is_minus_log_prob_of_the_drawn_action():
     torch.testing.assert_close(actor.rsample(feat, noise), torch.tanh(x))
 
 
-@pytest.mark.parametrize("bad", [-1e-3])
-def test_negative_actor_entropy_is_refused(bad):
+def test_negative_actor_entropy_is_refused():
     from btrl.errors import ConfigError
 
     with pytest.raises(ConfigError, match="actor_entropy"):
-        ActorCritic(8, 2, actor_entropy=bad)
+        ActorCritic(8, 2, actor_entropy=-1e-3)
 
 
 def test_entropy_bonus_pulls_a_saturated_actor_back():
