@@ -11,6 +11,7 @@ misses the goal.
   python benchmarks/learn_check.py --experiment smoke --steps 400     # seconds: does the script work
   python benchmarks/learn_check.py --parallel --steps 40000           # both at once, one core each
   python benchmarks/learn_check.py --no-train                         # score and plot existing runs
+  python benchmarks/learn_check.py --background none --out runs/lc_clean   # clean DMC: the agent alone
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 ROOT = Path(__file__).resolve().parents[1]
-TASK, BACKGROUND, GOAL, LAST_EVALS = "cartpole_swingup", "builtin", 3.0, 2
+TASK, GOAL, LAST_EVALS = "cartpole_swingup", 3.0, 2
 
 
 def train(run_dirs: dict[str, Path], args: argparse.Namespace) -> dict[str, float]:
@@ -45,7 +46,7 @@ def train(run_dirs: dict[str, Path], args: argparse.Namespace) -> dict[str, floa
         if run_dir.exists():
             shutil.rmtree(run_dir)  # a leftover replay or checkpoint would turn this into a resume
         command = [sys.executable, "-m", "btrl.train", f"experiment={args.experiment}", f"objective={objective}",
-                   f"task={TASK}", f"background={BACKGROUND}", f"hydra.run.dir={run_dir}"]
+                   f"task={TASK}", f"background={args.background}", f"hydra.run.dir={run_dir}"]
         command += [f"trainer.steps={args.steps}"] if args.steps else []
         command += args.extra
         print("$", " ".join(command), flush=True)
@@ -96,13 +97,13 @@ def run_config(run_dir: Path) -> DictConfig:
     return OmegaConf.load(run_dir / ".hydra" / "config.yaml")
 
 
-def summarise(run_dirs: dict[str, Path], random: list[float], seconds: dict[str, float]) -> dict:
+def summarise(run_dirs: dict[str, Path], random: list[float], seconds: dict[str, float], background: str) -> dict:
     """Final return per objective (mean of its last evals) and its ratio to the random policy's mean."""
     from btrl.analysis import final_returns, load_runs
 
     finals = final_returns(load_runs(list(run_dirs.values())), last=LAST_EVALS).set_index("run")
     random_mean = float(np.mean(random))
-    summary = {"task": TASK, "background": BACKGROUND, "goal_ratio": GOAL, "last_evals": LAST_EVALS,
+    summary = {"task": TASK, "background": background, "goal_ratio": GOAL, "last_evals": LAST_EVALS,
                "random": {"mean": random_mean, "std": float(np.std(random)), "episodes": len(random)},
                "objectives": {}}
     for objective, run_dir in run_dirs.items():
@@ -131,8 +132,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--objectives", nargs="+", default=["btrl", "dreamer"])
     parser.add_argument("--steps", type=int, default=None, help="trainer.steps (default: the experiment's)")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "learn_check")
+    parser.add_argument("--background", default="builtin", choices=["builtin", "none"],
+                        help="builtin: the check; none: clean DMC, to tell the agent from the backgrounds")
     parser.add_argument("--experiment", default="cpu", help="experiment config (smoke: a quick dry run)")
-    parser.add_argument("--random-episodes", type=int, default=5)
+    # Random returns spread widely (std ≈ 30): on cartpole_swingup the first 5 episodes average 53, the first 10 37.5.
+    parser.add_argument("--random-episodes", type=int, default=20)
     parser.add_argument("--parallel", action="store_true",
                         help="train the objectives at once, each with cores / objectives threads")
     parser.add_argument("--no-train", action="store_true", help="only score and plot existing runs in --out")
@@ -149,10 +153,11 @@ def main(argv: list[str] | None = None) -> int:
     configs = [run_config(d) for d in run_dirs.values()]
     assert all(c.env == configs[0].env and c.background == configs[0].background for c in configs)
     random = random_returns(configs[0], args.random_episodes)
-    summary = summarise(run_dirs, random, seconds)
+    background = str(configs[0].background.source)
+    summary = summarise(run_dirs, random, seconds, background)
     summary.update(experiment=args.experiment, steps=args.steps, extra=args.extra)
 
-    print(f"\n{TASK} ({BACKGROUND} backgrounds), final eval return = mean of the last {LAST_EVALS} evaluations")
+    print(f"\n{TASK} ({background} backgrounds), final eval return = mean of the last {LAST_EVALS} evaluations")
     print(f"{'random policy':14s} {summary['random']['mean']:9.1f} ± {summary['random']['std']:.1f} "
           f"({len(random)} episodes)")
     for objective, row in summary["objectives"].items():

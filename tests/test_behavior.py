@@ -156,3 +156,14 @@ def test_entropy_bonus_pulls_a_saturated_actor_back():
     bonus = grads[1e-2] - grads[0.0]  # the entropy term's own gradient
     assert torch.all(bonus[:2] > 0), bonus  # descent lowers the mean, out of saturation
     assert torch.all(bonus[2:] < 0), bonus  # descent widens the policy
+
+
+def test_mode_saturated_metric_counts_states_whose_eval_action_is_at_the_bound():
+    for bias, expected in ((5.0, 1.0), (0.0, 0.0)):
+        agent = _tiny_agent()
+        last = agent.behavior.actor.net[-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias[:2] = bias  # mean = 5·tanh(bias/5): 3.8 gives actions of 0.999, 0 gives 0
+        _, metrics = agent.training_step(_batch())
+        assert metrics["actor/mode_saturated"].item() == expected

@@ -10,6 +10,7 @@ log_video:
   _target_: btrl.callbacks.LogVideo
   every: 50000         # env steps; eval episode and (Dreamer) open-loop prediction
   fps: 20
+  length: 50           # frames per open-loop video: 5 context, then imagined
 progress:
   _target_: btrl.callbacks.ProgressBar
 collapse_watch:

@@ -138,9 +138,13 @@ def load_checkpoint(run_dir: str | Path) -> dict | None:
 class LogVideo:
     """Every `every` env steps: the evaluation episode and, for decoders, the open-loop prediction."""
 
-    def __init__(self, every: int = 50_000, fps: int = 20, context: int = 5, samples: int = 4):
+    def __init__(self, every: int = 50_000, fps: int = 20, context: int = 5, samples: int = 4,
+                 length: int = 50):
         self.every, self.fps = _positive("log_video.every", every), _positive("log_video.fps", fps)
+        # Frames per open-loop video (Dreamer's: 5 context + 45 imagined), independent of the training windows:
+        # short batches (experiment=cpu trains on 8 frames) would leave 3 imagined frames to look at.
         self.context, self.samples = context, samples
+        self.length = max(_positive("log_video.length", length), context + 1)
         self.last_step: int | None = None
 
     def on_env_step(self, trainer: Any) -> None:
@@ -156,7 +160,8 @@ class LogVideo:
         if trainer.last_eval_frames is not None:
             trainer.loggers.log_video("eval/episode", trainer.last_eval_frames, trainer.env_step, self.fps)
             trainer.last_eval_frames = None
-        length = min(trainer.batch_length, max(self.context + 1, trainer.batch_length))
+        # Shorter episodes than `length`: the training windows, which the replay is known to hold.
+        length = self.length if trainer.replay.has_sequences(self.length) else trainer.batch_length
         if not trainer.replay.has_sequences(length):
             return
         batch = trainer._batch_to_device(trainer.replay.sample(self.samples, length))

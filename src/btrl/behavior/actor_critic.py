@@ -205,6 +205,10 @@ class ActorCritic(nn.Module):
             metrics["actor/entropy"] = entropy.detach().mean()
         value_pred = self.critic(feat[:-1].detach())  # (H, N): v(s_t) for the state each return starts from
         critic_loss = 0.5 * (weight * (value_pred - returns.detach()) ** 2).mean()
+        with torch.no_grad():
+            # Share of start states whose eval action is pinned at the bound: near 1 is the constant-action
+            # plateau where the tanh's slope, and so the return's gradient, has all but vanished.
+            metrics["actor/mode_saturated"] = (self.actor.mode(start.feat).abs() > 0.99).float().mean()
         metrics.update({
             "actor/imagined_return": returns.detach().mean(),
             "actor/imagined_reward": reward.detach().mean(),
