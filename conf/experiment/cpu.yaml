@@ -14,11 +14,10 @@ trainer:
   prefill: 5000
   train_every: 1000
   train_ratio: 0.05      # 50 updates per 1000 env steps
-  # 64 short windows, not 16 long ones: as many frames and a little faster, but 4x the independent states
-  # per batch. The reward head learns sooner (benchmarks/reward_probe.py) and BTRL left the 74 plateau in
-  # 2 of 2 seeds, which no 16 x 32 run on natural backgrounds did (README, learn check).
-  batch_size: 64
-  batch_length: 8
+  # 64 x 8 windows (same frames, 4x the independent states) let BTRL leave the 74 plateau for a while but
+  # kept Dreamer on it even on clean DMC, where 16 x 32 reaches 4.3x random (README, learn check).
+  batch_size: 16
+  batch_length: 32
   log_every: 50
   precision: bf16        # autocast: 1.4-1.5x faster small-size updates on this CPU (AMX); see the README
 callbacks:
