@@ -1,6 +1,6 @@
 """Does it learn? BTRL and Dreamer at `experiment=cpu` on cartpole_swingup against a random policy.
 
-`make learn-check` (run by hand, not a test; ~25 min per objective on one core, both at once with --parallel).
+`make learn-check` (run by hand, not a test; 25-35 min per objective on one core, both at once with --parallel).
 Each objective trains in turn through the real CLI into <out>/<objective>; a random policy is scored on the
 same eval env (the runs' own config: eval videos, same seed offset as the trainer's eval env). Prints each
 objective's final eval return (mean of its last 2 evaluations) against random, with the ratio (goal >= 3), and writes

@@ -1,5 +1,5 @@
 # @package _global_
-# A small model sized for two CPU cores: 50k env steps in ~25 min on one core (`make learn-check`: cartpole_swingup;
+# A small model sized for two CPU cores: 50k env steps in 25-35 min on one core (`make learn-check`: cartpole_swingup;
 # its goal of 3x random is not reached yet, see the README).
 defaults:
   - override /model: small
