@@ -142,7 +142,7 @@ class LogVideo:
                  length: int = 50):
         self.every, self.fps = _positive("log_video.every", every), _positive("log_video.fps", fps)
         # Frames per open-loop video (Dreamer's: 5 context + 45 imagined), independent of the training windows:
-        # short batches (experiment=cpu trains on 8 frames) would leave 3 imagined frames to look at.
+        # short training windows (8 frames, say) would leave 3 imagined frames to look at.
         self.context, self.samples = context, samples
         self.length = max(_positive("log_video.length", length), context + 1)
         self.last_step: int | None = None
