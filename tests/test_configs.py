@@ -10,6 +10,7 @@ import math
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from hydra._internal.core_plugins import basic_sweeper
 from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -73,6 +74,18 @@ def test_experiment_composes_and_validates(experiment):
     validate(cfg)
     for part in ("model", "objective", "behavior", "agent"):  # every _target_ imports
         assert callable(instantiate(cfg[part]))
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_experiment_composes_with_every_behavior(experiment):
+    for behavior in options("behavior"):
+        cfg = compose_cfg(f"experiment={experiment}", f"behavior={behavior}")
+        validate(cfg)
+        # The experiment's sizes reach every behaviour, and each builds with them.
+        assert cfg.behavior.actor_units == compose_cfg(f"experiment={experiment}").behavior.actor_units
+        assert isinstance(instantiate(cfg.behavior)(feat_dim=8, action_dim=2), torch.nn.Module)
+    # Dreamer v1 stays the default.
+    assert compose_cfg(f"experiment={experiment}").behavior._target_ == "btrl.behavior.ActorCritic"
 
 
 @pytest.mark.parametrize("experiment", FIGURE_EXPERIMENTS)

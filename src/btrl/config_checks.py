@@ -24,14 +24,15 @@ POSITIVE_INTS = [
     "behavior.critic_units", "behavior.critic_layers", "objective.proj_dim", "objective.proj_units",
     "objective.depth", "objective.dim", "objective.feat_units", "objective.embed_units",
     "trainer.steps", "trainer.train_every", "trainer.batch_size", "trainer.batch_length",
-    "trainer.log_every", "trainer.max_nonfinite", "replay.capacity_frames",
+    "trainer.log_every", "trainer.max_nonfinite", "replay.capacity_frames", "behavior.bins",
 ]
 NON_NEGATIVE_INTS = ["objective.proj_layers", "trainer.prefill", "trainer.pretrain"]
 NON_NEGATIVE = ["objective.weight", "objective.lambd", "model.free_nats", "model.kl_scale",
-                "model.reward_scale", "agent.expl_noise", "behavior.actor_entropy"]
+                "model.reward_scale", "agent.expl_noise", "behavior.actor_entropy", "behavior.slow_critic_reg"]
 POSITIVE = ["agent.model_lr", "agent.actor_lr", "agent.critic_lr", "agent.grad_clip", "trainer.train_ratio",
-            "model.min_std", "behavior.init_std", "behavior.min_std", "behavior.mean_scale", "env.cache_mb"]
-UNIT_INTERVAL = ["behavior.gamma", "behavior.lambda_"]
+            "model.min_std", "behavior.init_std", "behavior.min_std", "behavior.mean_scale", "env.cache_mb",
+            "behavior.max_std", "behavior.slow_critic_rate", "behavior.return_floor"]
+UNIT_INTERVAL = ["behavior.gamma", "behavior.lambda_", "behavior.slow_critic_rate", "behavior.return_decay"]
 # What makes a resumed run a different experiment: these must match the run being resumed.
 MUST_MATCH_ON_RESUME = ["task", "background", "env.size", "env.action_repeat", "env.episode_length",
                         "env.camera", "model", "objective", "behavior", "seed"]

@@ -1,0 +1,317 @@
+"""DreamerV3's behaviour learner (Hafner et al. 2023), for continuous actions, behind Dreamer v1's interface.
+
+What it changes against `actor_critic.py` (Dreamer v1), each piece with its source in danijar/dreamerv3 —
+"2023" is the paper's code release (commit 8fa35f8, `dreamerv3/agent.py` ImagActorCritic/VFunction,
+`jaxutils.py`, `nets.py`), "HEAD" the current one (`dreamerv3/agent.py` imag_loss, `embodied/jax/`):
+
+- Returns are divided by a running 5th-95th percentile range with a floor of 1 (2023 `jaxutils.Moments`
+  perc_ema; HEAD `utils.Normalize` perc), so a fixed entropy weight of 3e-4 means the same on every task.
+- The actor is a Normal with mean tanh(x) and std in [0.1, 1] (2023 `nets.MLP` dist=normal; HEAD
+  bounded_normal); its noise is added after the squashing, so a mean at the bound still explores. Actions
+  enter the dynamics scaled into [-1, 1] (2023 RSSM action_clip; HEAD `rssm.py`).
+- The actor's gradient is REINFORCE with the critic as baseline (HEAD, for every action space) or
+  backpropagation through the frozen dynamics (2023 `actor_grad_cont: backprop`): `actor_grad`.
+- The critic predicts a 255-bin two-hot distribution over symlog(return) (2023 `jaxutils.DiscDist`), is
+  regularised towards a slow EMA copy of itself (2023 critic_slowreg logprob, slow_critic_fraction 0.02),
+  and the λ-return bootstraps from the fast critic unless `slow_target` (2023 and HEAD both default).
+- MLPs are Linear -> LayerNorm -> SiLU (2023 `norm: layer, act: silu`); the critic's output layer starts at
+  zero (outscale 0.0), so its first predictions are exactly 0.
+
+Not here: unimix (DreamerV3 mixes 1% uniform into *categorical* distributions, the discrete actions and
+latents; a continuous actor has none, its std floor plays that part), the replay-value loss of HEAD,
+a continuation head (DMC has no terminals: the discount is the constant `gamma` = 1 - 1/333), and
+DreamerV3's optimiser (LaProp, AGC): the Agent's Adam and learning rates are shared with Dreamer v1.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+from torch import Tensor, nn
+
+from btrl.behavior.actor_critic import frozen, lambda_return
+from btrl.errors import ConfigError
+from btrl.world_model.fast import MaybeCompiled
+from btrl.world_model.rssm import RSSMState
+
+ACTOR_GRADS = ("reinforce", "backprop")
+
+
+def symlog(x: Tensor) -> Tensor:
+    """sign(x) log(1 + |x|): compresses large magnitudes, ~identity near 0 (DreamerV3, eq. 1)."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: Tensor) -> Tensor:
+    """Inverse of symlog: sign(x) (exp|x| − 1)."""
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+def two_hot(x: Tensor, bins: Tensor) -> Tensor:
+    """Two-hot encoding (..., K) of x (...) over the sorted `bins` (K,): weights on the two nearest bins.
+
+    The weights interpolate linearly, so Σ_k w_k b_k = x inside the range; values outside it go to the end
+    bin. Same cases as 2023 `jaxutils.DiscDist.log_prob`.
+    """
+    k = bins.shape[0]
+    x = x.clamp(bins[0], bins[-1])
+    above = torch.searchsorted(bins, x.contiguous(), right=True).clamp(1, k - 1)  # first bin > x (or the last)
+    below = above - 1
+    lo, hi = bins[below], bins[above]
+    w_above = ((x - lo) / (hi - lo)).clamp(0, 1)
+    target = torch.zeros(*x.shape, k, dtype=x.dtype, device=x.device)
+    target.scatter_(-1, below.unsqueeze(-1), (1 - w_above).unsqueeze(-1))
+    target.scatter_add_(-1, above.unsqueeze(-1), w_above.unsqueeze(-1))
+    return target
+
+
+def mlp(in_dim: int, out_dim: int, units: int, layers: int, out_scale: float = 1.0) -> nn.Sequential:
+    """`layers` × (Linear, LayerNorm, SiLU), then a linear output whose Glorot weights are × out_scale."""
+    blocks: list[nn.Module] = []
+    dim = in_dim
+    for _ in range(layers):
+        blocks += [nn.Linear(dim, units), nn.LayerNorm(units), nn.SiLU()]
+        dim = units
+    blocks.append(nn.Linear(dim, out_dim))
+    for module in blocks:
+        if isinstance(module, nn.Linear):  # DreamerV3's fan-avg init; zero biases
+            nn.init.xavier_uniform_(module.weight)
+            nn.init.zeros_(module.bias)
+    with torch.no_grad():
+        blocks[-1].weight.mul_(out_scale)
+    return nn.Sequential(*blocks)
+
+
+class PercentileNormalizer(nn.Module):
+    """EMA of the batch's low and high percentiles; scale = max(floor, high − low) (2023 Moments perc_ema).
+
+    The EMAs start at 0 and are not debiased (2023; HEAD's `debias: False`), so early on the floor holds.
+    """
+
+    def __init__(self, decay: float = 0.99, low: float = 5.0, high: float = 95.0, floor: float = 1.0):
+        super().__init__()
+        if not (0.0 <= decay < 1.0 and 0.0 <= low < high <= 100.0 and floor > 0):
+            raise ConfigError(f"bad return normaliser: decay {decay} (in [0, 1)), percentiles {low} < {high} "
+                              f"(in [0, 100]), floor {floor} (> 0)")
+        self.decay, self.floor = decay, floor
+        self.register_buffer("quantiles", torch.tensor([low, high]) / 100.0)
+        self.register_buffer("low", torch.zeros(()))
+        self.register_buffer("high", torch.zeros(()))
+
+    @torch.no_grad()
+    def update(self, x: Tensor) -> None:
+        """Move the EMAs towards the percentiles of x (any shape); a non-finite batch leaves them as they are."""
+        low, high = torch.quantile(x.detach().float().reshape(-1), self.quantiles)  # numpy's linear rule
+        for buffer, value in ((self.low, low), (self.high, high)):
+            new = self.decay * buffer + (1 - self.decay) * value
+            # No host sync: a skipped (non-finite) update must not poison the statistics for good.
+            buffer.copy_(torch.where(torch.isfinite(new), new, buffer))
+
+    def scale(self) -> Tensor:
+        """max(floor, high − low), a scalar tensor."""
+        return torch.clamp(self.high - self.low, min=self.floor)
+
+
+class BoundedNormalActor(nn.Module):
+    """Normal(tanh(μ), σ) with σ = (max − min)·sigmoid(s + 2) + min, independent over action dims."""
+
+    def __init__(self, feat_dim: int, action_dim: int, units: int = 400, layers: int = 4, min_std: float = 0.1,
+                 max_std: float = 1.0):
+        super().__init__()
+        if not 0 < min_std < max_std:
+            raise ConfigError(f"behavior.min_std and max_std must satisfy 0 < min_std < max_std, got "
+                              f"{min_std}, {max_std}")
+        self.net = mlp(feat_dim, 2 * action_dim, units, layers)
+        self.min_std, self.max_std = min_std, max_std
+
+    def mean_std(self, feat: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and std (..., A) of the policy at feat (..., F)."""
+        raw_mean, raw_std = self.net(feat).float().chunk(2, dim=-1)
+        # +2: σ starts near its top, a broad policy (2023 nets.py and HEAD heads.py).
+        std = (self.max_std - self.min_std) * torch.sigmoid(raw_std + 2.0) + self.min_std
+        return torch.tanh(raw_mean), std
+
+    def rsample(self, feat: Tensor, noise: Tensor) -> Tensor:
+        """mean + std·noise for the standard-normal draw noise (..., A); unbounded (clip before use)."""
+        mean, std = self.mean_std(feat)
+        return mean + std * noise
+
+    def log_prob(self, feat: Tensor, action: Tensor) -> Tensor:
+        """log π(action | feat), summed over action dims (...,)."""
+        mean, std = self.mean_std(feat)
+        z = (action - mean) / std
+        return (-0.5 * z.pow(2) - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def entropy(self, feat: Tensor) -> Tensor:
+        """Closed-form entropy of the Normal (...,); it depends on σ alone."""
+        _, std = self.mean_std(feat)
+        return (0.5 * math.log(2 * math.pi * math.e) + std.log()).sum(-1)
+
+    def mode(self, feat: Tensor) -> Tensor:
+        """The evaluation action: the mean tanh(μ)."""
+        return self.mean_std(feat)[0]
+
+
+class TwoHotCritic(nn.Module):
+    """v(s) as a softmax over `bins` equally spaced bins of symlog(value) in [-20, 20] (2023 DiscDist)."""
+
+    def __init__(self, feat_dim: int, units: int = 400, layers: int = 3, bins: int = 255):
+        super().__init__()
+        if bins < 2:
+            raise ConfigError(f"behavior.bins must be at least 2, got {bins}")
+        # Zero output layer: uniform probabilities, and a prediction of exactly 0 by symmetry (outscale 0.0).
+        self.net = mlp(feat_dim, bins, units, layers, out_scale=0.0)
+        grid = torch.linspace(-20.0, 20.0, bins)
+        # Exactly antisymmetric (linspace's middle bin is 7e-8, not 0), as HEAD builds its bins from one half.
+        self.register_buffer("bins", (grid - grid.flip(0)) / 2)
+
+    def logits(self, feat: Tensor) -> Tensor:
+        """Logits (..., K) over the symlog bins, float32 also under autocast."""
+        return self.net(feat).float()
+
+    def forward(self, feat: Tensor) -> Tensor:
+        """Value of feat (..., F) -> (...): symexp of the expected bin."""
+        probs = self.logits(feat).softmax(-1)
+        # Summed from the middle outwards, so uniform probabilities over symmetric bins give exactly 0
+        # (a plain left-to-right sum leaves ~1e-7; HEAD outs.TwoHot.pred).
+        half, odd = divmod(len(self.bins), 2)
+        inner = probs[..., :half] * self.bins[:half]
+        outer = probs[..., half + odd:] * self.bins[half + odd:]
+        return symexp((inner.flip(-1) + outer).sum(-1))  # the middle bin (odd K) is 0
+
+    def loss(self, feat: Tensor, target: Tensor) -> Tensor:
+        """Cross-entropy (...,) of the prediction at feat against two_hot(symlog(target))."""
+        target = two_hot(symlog(target.detach().float()), self.bins)
+        return -(target * self.logits(feat).log_softmax(-1)).sum(-1)
+
+
+class DreamerV3Behavior(nn.Module):
+    """DreamerV3's actor-critic learned from imagined rollouts of `horizon` steps from every posterior state."""
+
+    def __init__(self, feat_dim: int, action_dim: int, horizon: int = 15, gamma: float = 0.997,
+                 lambda_: float = 0.95, actor_units: int = 400, actor_layers: int = 4, critic_units: int = 400,
+                 critic_layers: int = 3, min_std: float = 0.1, max_std: float = 1.0, actor_entropy: float = 3e-4,
+                 actor_grad: str = "reinforce", bins: int = 255, slow_critic_rate: float = 0.02,
+                 slow_critic_reg: float = 1.0, slow_target: bool = False, return_decay: float = 0.99,
+                 return_low: float = 5.0, return_high: float = 95.0, return_floor: float = 1.0,
+                 compile: bool = False):
+        super().__init__()
+        if horizon < 1:
+            raise ConfigError(f"behavior.horizon must be a positive integer, got {horizon}")
+        if not 0.0 <= gamma <= 1.0 or not 0.0 <= lambda_ <= 1.0:
+            raise ConfigError(f"behavior.gamma and behavior.lambda_ must lie in [0, 1], got {gamma}, {lambda_}")
+        if actor_grad not in ACTOR_GRADS:
+            raise ConfigError(f"behavior.actor_grad must be one of {', '.join(ACTOR_GRADS)}, got {actor_grad!r}")
+        if actor_entropy < 0 or slow_critic_reg < 0 or not 0 < slow_critic_rate <= 1:
+            raise ConfigError(f"behavior.actor_entropy and slow_critic_reg must be >= 0 and slow_critic_rate in "
+                              f"(0, 1], got {actor_entropy}, {slow_critic_reg}, {slow_critic_rate}")
+        self.horizon, self.gamma, self.lambda_ = horizon, gamma, lambda_
+        self.actor_entropy, self.actor_grad = actor_entropy, actor_grad
+        self.slow_critic_rate, self.slow_critic_reg, self.slow_target = slow_critic_rate, slow_critic_reg, slow_target
+        self.action_dim = action_dim
+        self.actor = BoundedNormalActor(feat_dim, action_dim, actor_units, actor_layers, min_std, max_std)
+        self.critic = TwoHotCritic(feat_dim, critic_units, critic_layers, bins)
+        # Not an optimizer's parameters (Agent.configure_optimizers takes actor and critic), but in the
+        # state_dict, so a resumed run continues with the same slow critic.
+        self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.return_norm = PercentileNormalizer(return_decay, return_low, return_high, return_floor)
+        self.compile_steps(compile)
+
+    def compile_steps(self, enabled: bool = True, mode: str | None = None) -> None:
+        """torch.compile the imagination step (actor + prior, one graph); eager after one warning if it fails."""
+        self._step = MaybeCompiled(self._imagine_step, enabled, mode, name="imagination step")
+
+    def _imagine_step(self, rssm: nn.Module, feat: Tensor, stoch: Tensor, deter: Tensor, action_noise: Tensor,
+                      state_noise: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """One imagined step from feat (N, F) -> next (feat, stoch, deter) and the sampled action (N, A)."""
+        action = self.actor.rsample(feat, action_noise)  # (N, A), unbounded
+        # Into [-1, 1] for the dynamics, by a factor without gradient (2023 RSSM action_clip): the world model
+        # never saw actions outside the box, and the pathwise gradient still flows.
+        clipped = action * (1.0 / action.detach().abs().clamp(min=1.0))
+        prior = rssm._prior(stoch, deter, rssm._project_action(clipped), state_noise)
+        return prior.feat, prior.stoch, prior.deter, action
+
+    def imagine(self, rssm: nn.Module, start: RSSMState) -> tuple[Tensor, Tensor]:
+        """Features (H+1, N, F) of a rollout from start (N, ...) and the actions (H, N, A) taken from feat[:-1]."""
+        feat, stoch, deter = start.feat, start.stoch, start.deter
+        feats, actions = [feat], []
+        for _ in range(self.horizon):
+            action_noise = torch.randn(*stoch.shape[:-1], self.action_dim, device=feat.device)
+            state_noise = torch.randn_like(stoch, dtype=torch.float32)
+            feat, stoch, deter, action = self._step(rssm, feat, stoch, deter, action_noise, state_noise)
+            feats.append(feat)
+            actions.append(action)
+        return torch.stack(feats, 0), torch.stack(actions, 0)
+
+    def _rollout(self, world_model: nn.Module, start: RSSMState) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Imagined features (H+1, N, F), actions (H, N, A), rewards (H, N) and bootstrap values (H+1, N)."""
+        target_critic = self.slow_critic if self.slow_target else self.critic
+        if self.actor_grad == "reinforce":
+            # The score-function gradient needs no path through the dynamics: imagine without a graph.
+            with torch.no_grad():
+                feat, action = self.imagine(world_model.rssm, start)
+                return feat, action, world_model.reward(feat[1:]).float(), target_critic(feat)
+        with frozen(world_model, self.critic):  # backprop: the return's gradient reaches only the actor
+            feat, action = self.imagine(world_model.rssm, start)
+            return feat, action, world_model.reward(feat[1:]).float(), target_critic(feat)
+
+    def loss(self, world_model: nn.Module, start: RSSMState) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """Actor and critic losses from rollouts that start at `start` (any leading dims, detached here).
+
+        A training step: each call also advances the return normaliser and the slow critic.
+        """
+        start = start.detach().reshape(-1)  # (N, ...) with N = B·T
+        feat, action, reward, value = self._rollout(world_model, start)  # (H+1,N,F) (H,N,A) (H,N) (H+1,N)
+        discount = torch.full_like(reward, self.gamma)
+        returns = lambda_return(reward, value[1:], discount, value[-1], self.lambda_)  # (H, N), for feat[:-1]
+        # Later steps of a rollout count less, as in the discounted return (2023 traj['weight']).
+        weight = torch.cumprod(torch.cat([torch.ones_like(discount[:1]), discount[:-1]]), 0)
+        self.return_norm.update(returns)
+        scale = self.return_norm.scale()
+        states = feat[:-1].detach()  # the policy and critic are trained at the imagined states, not through them
+        entropy = self.actor.entropy(states)  # (H, N)
+        if self.actor_grad == "reinforce":
+            advantage = ((returns - value[:-1]) / scale).detach()  # (2023 ImagActorCritic.loss; HEAD imag_loss)
+            objective = self.actor.log_prob(states, action.detach()) * advantage
+        else:
+            # The pathwise gradient of R/S; the baseline v(s_t) only reduces the variance of REINFORCE.
+            objective = returns / scale
+        actor_loss = -(weight * (objective + self.actor_entropy * entropy)).mean()
+
+        critic_loss = self.critic.loss(states, returns)  # (H, N)
+        with torch.no_grad():
+            slow_value = self.slow_critic(states)
+        critic_loss = (weight * (critic_loss + self.slow_critic_reg * self.critic.loss(states, slow_value))).mean()
+        self._update_slow_critic()
+        return actor_loss, critic_loss, self._metrics(start, returns, reward, value, entropy, scale)
+
+    @torch.no_grad()
+    def _update_slow_critic(self) -> None:
+        # Here, not after the optimizer step: only the Trainer steps optimizers and it has no per-module
+        # post-step hook, so the EMA mixes in the critic as it was before this update — a lag of one update
+        # at a time constant of 1 / slow_critic_rate (50) updates.
+        for slow, fast in zip(self.slow_critic.parameters(), self.critic.parameters()):
+            slow.lerp_(fast.detach(), self.slow_critic_rate)
+
+    @torch.no_grad()
+    def _metrics(self, start: RSSMState, returns: Tensor, reward: Tensor, value: Tensor, entropy: Tensor,
+                 scale: Tensor) -> dict[str, Tensor]:
+        # Share of start states whose eval action is pinned at the bound (as for Dreamer v1).
+        saturated = (self.actor.mode(start.feat).abs() > 0.99).float().mean()
+        _, std = self.actor.mean_std(start.feat)
+        return {"actor/mode_saturated": saturated, "actor/std": std.mean(), "actor/entropy": entropy.mean(),
+                "actor/imagined_return": returns.detach().mean(), "actor/imagined_reward": reward.detach().mean(),
+                "actor/return_scale": scale, "actor/return_low": self.return_norm.low.clone(),
+                "actor/return_high": self.return_norm.high.clone(), "critic/value": value[:-1].detach().mean()}
+
+    @torch.no_grad()
+    def act(self, feat: Tensor, explore: bool, noise: float) -> Tensor:
+        """Action for feat (N, F): a policy sample plus Gaussian `noise` (the Agent's), or the mean when evaluating."""
+        if not explore:
+            return self.actor.mode(feat)
+        action = self.actor.rsample(feat, torch.randn(*feat.shape[:-1], self.action_dim, device=feat.device))
+        if noise > 0:
+            action = action + noise * torch.randn_like(action)
+        return action.clamp(-1.0, 1.0)

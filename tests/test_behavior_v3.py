@@ -1,0 +1,271 @@
+"""DreamerV3 behaviour: the percentile normaliser, the symlog two-hot critic, gradient isolation, saturation."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from btrl.behavior import DreamerV3Behavior, PercentileNormalizer, TwoHotCritic, symexp, symlog, two_hot
+from btrl.errors import ConfigError
+from btrl.world_model.rssm import RSSMState
+
+
+# ---------------------------------------------------------------------------------- return normaliser
+def test_percentile_normaliser_matches_numpy_over_a_stream_of_batches():
+    """EMA of np.percentile(x, 5) and (x, 95), from 0, decay 0.99; scale max(1, high − low)."""
+    rng = np.random.default_rng(0)
+    norm = PercentileNormalizer(decay=0.99, low=5.0, high=95.0, floor=1.0)
+    low = high = 0.0
+    floors = 0
+    for step in range(300):
+        # Small returns first (the floor holds), then a wide, shifted, skewed distribution.
+        x = rng.normal(size=(15, 64)) * (0.1 if step < 100 else 30.0) + (0 if step < 100 else 50.0)
+        x[0, :3] = rng.exponential(200.0, size=3)  # outliers the percentiles must ignore
+        norm.update(torch.tensor(x, dtype=torch.float32))
+        low = 0.99 * low + 0.01 * np.percentile(x, 5)
+        high = 0.99 * high + 0.01 * np.percentile(x, 95)
+        assert norm.low.item() == pytest.approx(low, rel=1e-4, abs=1e-5)
+        assert norm.high.item() == pytest.approx(high, rel=1e-4, abs=1e-5)
+        assert norm.scale().item() == pytest.approx(max(1.0, high - low), rel=1e-4)
+        floors += high - low < 1.0
+    assert floors >= 100 and norm.scale().item() > 10  # both regimes were met
+
+
+def test_percentile_normaliser_ignores_a_non_finite_batch():
+    norm = PercentileNormalizer()
+    norm.update(torch.arange(100.0))
+    before = (norm.low.clone(), norm.high.clone())
+    norm.update(torch.full((10,), float("nan")))
+    assert torch.equal(norm.low, before[0]) and torch.equal(norm.high, before[1])
+
+
+# ------------------------------------------------------------------------------------ two-hot critic
+def test_symlog_inverts():
+    x = torch.tensor([-1e6, -3.0, -1e-3, 0.0, 2e-4, 1.0, 7.5, 1e8], dtype=torch.float64)
+    torch.testing.assert_close(symexp(symlog(x)), x, rtol=1e-12, atol=0)
+
+
+def test_two_hot_round_trips_through_the_expected_bin():
+    bins = torch.linspace(-20.0, 20.0, 255, dtype=torch.float64)
+    rng = np.random.default_rng(1)
+    values = np.concatenate([rng.normal(0, 1, 200), rng.normal(0, 1000, 200), [0.0, 1.0, -1.0, 1e6, -1e6]])
+    values = torch.tensor(values)
+    values = torch.cat([values, symexp(bins[[0, 1, 127, 253, 254]])])  # exactly on bins, the ends included
+    target = two_hot(symlog(values), bins)  # (V, K)
+    assert torch.all(target >= 0) and torch.allclose(target.sum(-1), torch.ones(len(values), dtype=bins.dtype))
+    assert torch.all((target > 0).sum(-1) <= 2)
+    nonzero = [torch.nonzero(row).flatten() for row in target]
+    assert all(len(i) == 1 or i[1] - i[0] == 1 for i in nonzero)  # two neighbouring bins
+    torch.testing.assert_close(symexp(target @ bins), values, rtol=1e-9, atol=1e-12)
+
+
+def test_two_hot_clips_values_beyond_the_bins():
+    bins = torch.linspace(-20.0, 20.0, 255)
+    target = two_hot(torch.tensor([-25.0, 30.0]), bins)
+    assert target[0, 0] == 1 and target[1, -1] == 1
+
+
+def test_critic_loss_is_cross_entropy_against_the_two_hot_target():
+    torch.manual_seed(0)
+    critic = TwoHotCritic(6, units=8, layers=1)
+    nn.init.normal_(critic.net[-1].weight)  # away from the all-zero output of a fresh critic
+    feat, target = torch.randn(5, 7, 6), torch.randn(5, 7) * 50
+    expected = F.cross_entropy(critic.logits(feat).flatten(0, 1), two_hot(symlog(target), critic.bins).flatten(0, 1),
+                               reduction="none").reshape(5, 7)
+    torch.testing.assert_close(critic.loss(feat, target), expected)
+
+
+def test_fresh_critic_predicts_zero():
+    critic = TwoHotCritic(6, units=8, layers=2)
+    assert torch.equal(critic(torch.randn(4, 6)), torch.zeros(4))
+
+
+def test_critic_trained_on_a_target_predicts_it():
+    """The loss is minimised where the prediction is the target's two-hot, so the value is recovered."""
+    torch.manual_seed(0)
+    critic = TwoHotCritic(4, units=16, layers=1)
+    opt = torch.optim.Adam(critic.parameters(), lr=1e-2)
+    feat = torch.eye(4)
+    target = torch.tensor([-300.0, -0.5, 2.0, 120.0])
+    for _ in range(400):
+        opt.zero_grad()
+        critic.loss(feat, target).mean().backward()
+        opt.step()
+    torch.testing.assert_close(critic(feat), target, rtol=0.02, atol=0.02)
+
+
+# ------------------------------------------------------------------------------------ in the agent
+def _tiny_agent(**behavior_kwargs):
+    from btrl.agent import Agent
+    from btrl.objectives.barlow import BarlowTwinsObjective
+    from btrl.world_model import WorldModel
+
+    torch.manual_seed(0)
+    objective = functools.partial(BarlowTwinsObjective, proj_dim=16)
+    world_model = WorldModel(obs_shape=(3, 64, 64), action_dim=2, objective=objective, cnn_depth=4,
+                             deter=16, stoch=8, hidden=16, reward_units=16)
+    behavior = DreamerV3Behavior(world_model.rssm.feat_dim, 2, horizon=4, actor_units=16, actor_layers=2,
+                                 critic_units=16, critic_layers=2, **behavior_kwargs)
+    return Agent(world_model, behavior)
+
+
+def _batch(b=3, t=6):
+    g = torch.Generator().manual_seed(1)
+    return {"obs": torch.randint(0, 255, (b, t, 64, 64, 3), dtype=torch.uint8, generator=g),
+            "action": torch.rand(b, t, 2, generator=g) * 2 - 1, "reward": torch.rand(b, t, generator=g),
+            "is_first": torch.zeros(b, t, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)}
+
+
+@pytest.mark.parametrize("actor_grad", ["reinforce", "backprop"])
+def test_actor_step_leaves_world_model_and_critic_unchanged(actor_grad):
+    agent = _tiny_agent(actor_grad=actor_grad)
+    optimizers = agent.configure_optimizers()
+    losses, _ = agent.training_step(_batch())
+    before = {n: p.detach().clone() for n, p in agent.named_parameters()}
+    losses["actor"].backward()
+    for name, p in agent.named_parameters():
+        if not name.startswith("behavior.actor."):
+            assert p.grad is None or torch.count_nonzero(p.grad) == 0, name
+    assert any(p.grad is not None and torch.count_nonzero(p.grad) for p in agent.behavior.actor.parameters())
+    optimizers["actor"].optimizer.step()
+    for name, p in agent.named_parameters():
+        if not name.startswith("behavior.actor."):
+            assert torch.equal(before[name], p.detach()), f"{name} changed in an actor step"
+
+
+@pytest.mark.parametrize("actor_grad", ["reinforce", "backprop"])
+def test_critic_loss_reaches_only_the_critic(actor_grad):
+    agent = _tiny_agent(actor_grad=actor_grad)
+    losses, _ = agent.training_step(_batch())
+    losses["critic"].backward()
+    for name, p in agent.named_parameters():
+        if not name.startswith("behavior.critic."):
+            assert p.grad is None, f"critic loss reached {name}"
+    assert all(p.grad is not None for p in agent.behavior.critic.parameters())
+
+
+def test_slow_critic_is_an_ema_of_the_critic_and_no_optimizer_owns_it():
+    agent = _tiny_agent(slow_critic_rate=0.02)
+    behavior = agent.behavior
+    owned = {id(p) for spec in agent.configure_optimizers().values() for p in spec.params}
+    assert not any(id(p) in owned or p.requires_grad for p in behavior.slow_critic.parameters())
+    with torch.no_grad():
+        for p in behavior.critic.parameters():
+            p.add_(1.0)
+    slow = [p.detach().clone() for p in behavior.slow_critic.parameters()]
+    agent.training_step(_batch())
+    for old, new, fast in zip(slow, behavior.slow_critic.parameters(), behavior.critic.parameters()):
+        torch.testing.assert_close(new, 0.98 * old + 0.02 * fast)
+    assert "behavior.slow_critic.net.0.weight" in agent.state_dict()  # a resumed run keeps it
+    assert "behavior.return_norm.high" in agent.state_dict()
+
+
+def test_metrics_and_config_refusals():
+    _, metrics = _tiny_agent().training_step(_batch())
+    for key in ("actor/return_scale", "actor/entropy", "actor/mode_saturated", "critic/value", "actor/std"):
+        assert key in metrics and torch.isfinite(metrics[key])
+    assert metrics["actor/return_scale"].item() == 1.0  # the floor: a fresh model's returns are tiny
+    for kwargs, match in (({"actor_grad": "pathwise"}, "actor_grad"), ({"min_std": 1.0}, "min_std"),
+                          ({"actor_entropy": -1.0}, "actor_entropy"), ({"return_low": 99.0}, "percentiles")):
+        with pytest.raises(ConfigError, match=match):
+            DreamerV3Behavior(8, 2, **kwargs)
+
+
+def test_act_modes_stay_in_the_box():
+    agent = _tiny_agent()
+    feat = torch.randn(64, agent.world_model.rssm.feat_dim) * 10
+    mode = agent.behavior.act(feat, explore=False, noise=0.3)
+    assert torch.equal(mode, agent.behavior.act(feat, explore=False, noise=0.3))
+    sample = agent.behavior.act(feat, explore=True, noise=0.0)
+    assert sample.abs().max() <= 1 and mode.abs().max() < 1 and not torch.equal(sample, mode)
+
+
+# -------------------------------------------------------------------------------- a saturated actor
+A, D = 2, 3
+
+
+class _ActionIsState(nn.Module):
+    """A world whose next stochastic state is the action taken, rewarded −|s|²: the best action is 0."""
+
+    class _RSSM(nn.Module):
+        def _project_action(self, action):
+            return action
+
+        def _prior(self, stoch, deter, action, noise):
+            return RSSMState(action, torch.ones_like(action), action, deter)
+
+    def __init__(self):
+        super().__init__()
+        self.rssm = self._RSSM()
+
+    def reward(self, feat):
+        return -feat[..., -A:].pow(2).sum(-1)
+
+
+def _saturated_actor_grad(actor_grad: str, actor_entropy: float, raw_mean: float = 3.0) -> torch.Tensor:
+    """Gradient of the actor loss on the output bias of an actor whose mean is tanh(raw_mean) everywhere."""
+    torch.manual_seed(0)
+    start = RSSMState(torch.zeros(4096, A), torch.ones(4096, A), torch.zeros(4096, A), torch.randn(4096, D))
+    behavior = DreamerV3Behavior(D + A, A, horizon=5, actor_units=16, actor_layers=2, critic_units=16,
+                                 critic_layers=2, actor_grad=actor_grad, actor_entropy=actor_entropy)
+    last = behavior.actor.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias[:A] = raw_mean  # eval action tanh(3) = 0.995: at the bound
+        last.bias[A:] = -4.0  # std = 0.9 sigmoid(-2) + 0.1 = 0.21: near its floor
+    actor_loss, _, metrics = behavior.loss(_ActionIsState(), start)
+    assert metrics["actor/mode_saturated"].item() == (1.0 if raw_mean > 2.7 else 0.0)
+    actor_loss.backward()
+    return last.bias.grad.clone()
+
+
+@pytest.mark.parametrize("actor_grad", ["reinforce", "backprop"])
+def test_a_saturated_actor_is_pulled_back(actor_grad):
+    """At the bound the return's gradient still lowers the mean, and the entropy term widens the policy."""
+    grad = _saturated_actor_grad(actor_grad, 0.0)
+    assert torch.all(grad[:A] > 0), grad  # gradient descent moves the mean towards the better action 0
+    # What is left of it is the slope of tanh at the mean, 1 − tanh²(3) ≈ 0.01 of that at an unsaturated mean.
+    unsaturated = _saturated_actor_grad(actor_grad, 0.0, raw_mean=0.5)
+    ratio = grad[:A] / unsaturated[:A]
+    assert torch.all(ratio > 0.003), ratio
+    entropy_only = _saturated_actor_grad(actor_grad, 1.0) - grad  # the entropy term's own gradient (× 1/3e-4)
+    assert torch.all(entropy_only[A:] < 0), entropy_only  # descent raises the std
+
+
+def test_a_saturated_actor_still_explores():
+    """Noise is added after the tanh: actions at a saturated mean still spread by about the std floor."""
+    agent = _tiny_agent()
+    last = agent.behavior.actor.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias[:A] = 3.0
+        last.bias[A:] = -20.0  # std at its floor, 0.1
+    feat = torch.randn(20_000, agent.world_model.rssm.feat_dim)
+    actions = agent.behavior.act(feat, explore=True, noise=0.0)
+    # Normal(0.995, 0.1) clipped at 1: about half the draws land inside, spread over 0.8-1.0.
+    inside = actions[actions < 1]
+    assert 0.4 < inside.numel() / actions.numel() < 0.6 and inside.std() > 0.05 and inside.min() < 0.8
+    assert math.isclose(agent.behavior.actor.mode(feat).mean().item(), math.tanh(3.0), rel_tol=1e-5)
+
+
+# ------------------------------------------------------------------------------------- end to end
+@pytest.mark.slow
+def test_smoke_run_with_dreamer_v3(tmp_path):
+    """`btrl-train behavior=dreamer_v3 experiment=smoke` trains, evaluates, logs and checkpoints."""
+    from cli import read_metrics, train
+
+    run_dir = tmp_path / "v3"
+    train("behavior=dreamer_v3", "experiment=smoke", f"hydra.run.dir={run_dir}")
+    metrics = read_metrics(run_dir)
+    assert max(m["step"] for m in metrics) == 400 and any("eval/return" in m for m in metrics)
+    logged = [m for m in metrics if "actor/return_scale" in m]
+    assert logged and all(math.isfinite(m["loss/actor"]) and m["actor/return_scale"] >= 1 for m in logged)
+    ckpt = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    assert ckpt["counters"]["update_step"] == 8
+    assert "behavior.slow_critic.net.0.weight" in ckpt["agent"]
