@@ -9,8 +9,10 @@ defaults:
   - behavior: dreamer_v1
   - trainer: default
   - callbacks: default
+  - logger: tensorboard     # logger=wandb adds Weights & Biases
   - _self_
   - optional experiment: null
+  - override hydra/job_logging: btrl   # <run>/train.log: progress, evaluations, checkpoints
 
 seed: 0
 # auto: CUDA when present, else CPU.

@@ -44,6 +44,10 @@ def write_video(path: Path, frames: int) -> Path:
     ("objectiv.weight=1", r"unknown config key 'objectiv.weight' \(did you mean: objective.weight"),
     ("trainer.steps=[1,", r"cannot parse the command line"),
     ("background.mask=red", r"unknown background.mask 'red' \(did you mean: red_key"),
+    ("objective=BTRL", r"unknown objective 'BTRL' \(did you mean: btrl\?\)"),
+    ("model=Tiny", r"unknown model 'Tiny' \(did you mean: tiny\?\)"),
+    ("steps=1000", r"unknown config key 'steps' \(did you mean: trainer.steps\?\)"),
+    ("task=cheeta_run", r"any other dm_control task: task.name=<domain_task>"),
 ])
 def test_unknown_names_and_keys_get_close_matches(arg, match):
     fails([arg], match)
@@ -180,6 +184,20 @@ def test_cli_unknown_objective_makes_no_run_directory(tmp_path):
                                 check=False))
     assert "did you mean: btrl?" in line
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_cli_a_value_refused_after_hydra_made_the_directory_leaves_none(tmp_path):
+    """trainer.precision is checked when the Trainer is built, inside the Hydra job: its folder is removed."""
+    line = one_error_line(train("experiment=smoke", "trainer.precision=fp16", f"hydra.run.dir={tmp_path / 'run'}",
+                                check=False))
+    assert "trainer.precision must be '32' or 'bf16', got 'fp16'" in line
+    assert not (tmp_path / "run").exists()
+    # The default layout runs/<date>/<time>_...: neither the run's folder nor an emptied date folder is left.
+    cwd = tmp_path / "project"
+    cwd.mkdir()
+    one_error_line(train("experiment=smoke", "callbacks.evaluate.every=0", cwd=cwd, check=False))
+    assert not (cwd / "runs").exists() or not any((cwd / "runs").iterdir())
 
 
 @pytest.mark.slow

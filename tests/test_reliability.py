@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+import os
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -18,7 +20,9 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from btrl.callbacks import Checkpoint, CollapseWatch, load_checkpoint
+from btrl.config_checks import check_overrides
 from btrl.replay import EpisodeReplay
+from btrl.train import build
 from cli import ROOT, cli_env, read_metrics, train
 
 INJECT = "+callbacks.inject._target_=btrl.callbacks.InjectNonFinite"
@@ -85,9 +89,9 @@ def test_sigkill_then_resume_loses_nothing(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigterm_stops_with_a_final_checkpoint(tmp_path):
+def test_sigterm_stops_with_a_final_checkpoint_and_the_printed_command_continues(tmp_path):
     run_dir = tmp_path / "run"
-    proc = start("trainer.steps=5000", f"hydra.run.dir={run_dir}")
+    proc = start("trainer.steps=600", f"hydra.run.dir={run_dir}")
     try:
         wait_for(lambda: len(episode_files(run_dir)) >= 2, proc)
         proc.send_signal(signal.SIGTERM)
@@ -98,8 +102,63 @@ def test_sigterm_stops_with_a_final_checkpoint(tmp_path):
     assert "got signal 15" in out and "stopped by a signal" in out
     saved = counters(run_dir)
     stopped_at = int(re.search(r"env steps (\d+), updates (\d+)", out)[1])
-    assert saved["env_step"] == stopped_at and 200 <= stopped_at < 5000 and saved["update_step"] >= 2
+    assert saved["env_step"] == stopped_at and 200 <= stopped_at < 600 and saved["update_step"] >= 2
     assert max(m["step"] for m in read_metrics(run_dir)) <= saved["env_step"]
+    # The stop message's command, run as printed (btrl-train is this interpreter's btrl.train), finishes the run.
+    command = shlex.split(re.search(r"continue with: (btrl-train [^)]*)\)", out)[1])
+    assert command[1:] == [f"resume={run_dir}"]
+    subprocess.run([sys.executable, "-m", "btrl.train", *command[1:]], cwd=ROOT, env=cli_env(), check=True,
+                   capture_output=True, timeout=300)
+    assert counters(run_dir)["env_step"] == 600 and counters(run_dir)["update_step"] == 12
+
+
+@pytest.mark.slow
+def test_a_stop_signal_during_an_evaluation_stops_within_seconds(tmp_path):
+    """The evaluation at step 200 would take minutes (400 episodes); Ctrl-C abandons it and skips the final one."""
+    run_dir = tmp_path / "run"
+    proc = start("trainer.steps=600", "callbacks.evaluate.every=200", "callbacks.evaluate.episodes=400",
+                 f"hydra.run.dir={run_dir}")
+    try:
+        wait_for(lambda: len(episode_files(run_dir)) >= 2, proc)  # step 200: its evaluation starts now
+        time.sleep(1.0)
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+        took = time.monotonic() - sent
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err[-3000:]
+    assert took < 15, took
+    assert counters(run_dir)["env_step"] == 200  # the checkpoint of the stop
+    assert not [m for m in read_metrics(run_dir) if "eval/return" in m]  # no partial or final evaluation row
+    assert "evaluation abandoned by the stop signal" in (run_dir / "train.log").read_text()
+
+
+def test_signal_handlers_stay_installed_through_the_final_checkpoint(tmp_path):
+    """A signal during on_fit_end is btrl's (a stop request, then 'at once'), not the default handler's."""
+    cfg = check_overrides(["experiment=smoke", "trainer.steps=100", "trainer.prefill=100"])
+    trainer, agent, train_env, eval_env, replay, loggers, checkpoint = build(cfg, tmp_path)
+    seen = []
+
+    class SignalsAtTheEnd:
+        def on_fit_end(self, trainer):
+            os.kill(os.getpid(), signal.SIGTERM)
+            seen.append(trainer.should_stop)
+            with pytest.raises(KeyboardInterrupt):  # the second signal stops at once
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(1.0)
+
+    trainer.callbacks.insert(0, SignalsAtTheEnd())
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: seen.append("not btrl's handler"))
+    try:
+        trainer.fit(agent, train_env, eval_env, replay, loggers, tmp_path, action_repeat=2)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        loggers.close()
+        train_env.close()
+        eval_env.close()
+    assert seen == [True]
+    assert counters(tmp_path)["env_step"] == 100  # the final checkpoint was still written
 
 
 def test_truncated_checkpoint_falls_back_to_previous(tmp_path):

@@ -52,7 +52,9 @@ class Evaluate:
             self._run(trainer)
 
     def on_fit_end(self, trainer: Any) -> None:
-        if self.last_step != trainer.env_step and trainer.update_step > 0 and not trainer.crashed:
+        # Not after a stop signal: a full evaluation took 25 s to minutes, and its row fell off the grid.
+        if (self.last_step != trainer.env_step and trainer.update_step > 0 and not trainer.crashed
+                and not trainer.should_stop):
             self._run(trainer)
 
 
@@ -82,6 +84,7 @@ class Checkpoint:
         atomic_write_bytes(path, buffer.getvalue())
         trainer.loggers.flush()
         self.last_step = trainer.env_step
+        log.info(f"env step {trainer.env_step}: checkpoint {path} (updates {trainer.update_step})")
         return path
 
     def on_env_step(self, trainer: Any) -> None:
@@ -152,13 +155,19 @@ class LogVideo:
             self.log(trainer)
 
     def on_fit_end(self, trainer: Any) -> None:
-        if trainer.update_step > 0 and not trainer.crashed and self.last_step != trainer.env_step:
+        if (trainer.update_step > 0 and not trainer.crashed and not trainer.should_stop
+                and self.last_step != trainer.env_step):
             self.log(trainer)
 
     def log(self, trainer: Any) -> None:
+        from btrl.loggers import write_mp4
+
         self.last_step = trainer.env_step
         if trainer.last_eval_frames is not None:
             trainer.loggers.log_video("eval/episode", trainer.last_eval_frames, trainer.env_step, self.fps)
+            # Also a file any player opens: <run>/videos/eval_<env step>.mp4.
+            write_mp4(trainer.run_dir / "videos" / f"eval_{trainer.env_step}.mp4", trainer.last_eval_frames,
+                      self.fps)
             trainer.last_eval_frames = None
         # Shorter episodes than `length`: the training windows, which the replay is known to hold.
         length = self.length if trainer.replay.has_sequences(self.length) else trainer.batch_length
@@ -175,29 +184,50 @@ class LogVideo:
 
 
 class ProgressBar:
-    """tqdm over env steps with fps, last returns and ETA."""
+    """tqdm over env steps with fps, last returns and ETA; the same as a line in the run's log every `log_every`.
 
-    def __init__(self, refresh_every: int = 100):
+    In a multirun the bar carries the trainer's label (`job 3: btrl cheetah_run s1`), so the jobs that a
+    parallel launcher runs at once can be told apart, and each job's log (`<job>/train.log`) has its progress.
+    """
+
+    def __init__(self, refresh_every: int = 100, log_every: float = 0.1):
         self.refresh_every = refresh_every
+        if not 0 < log_every <= 1:
+            raise ConfigError(f"callbacks.progress.log_every must be a fraction in (0, 1], got {log_every!r}")
+        self.log_every = log_every  # of trainer.steps, between progress lines in the log
         self.bar = None
 
     def on_fit_start(self, trainer: Any) -> None:
         from tqdm.auto import tqdm
 
+        label = getattr(trainer, "label", None)
         self.bar = tqdm(total=trainer.steps, initial=trainer.env_step, unit="step", dynamic_ncols=True,
-                        desc="env steps", disable=os.environ.get("BTRL_NO_PROGRESS") == "1")
+                        desc=f"{label}: env steps" if label else "env steps",
+                        disable=os.environ.get("BTRL_NO_PROGRESS") == "1")
         self.shown = trainer.env_step
+        self.logged = trainer.env_step
+        log.info(f"{label + ': ' if label else ''}env step {trainer.env_step} of {trainer.steps}: "
+                 f"{'resuming' if trainer.env_step else 'starting'}")
+
+    def _postfix(self, trainer: Any) -> dict[str, Any]:
+        postfix = {"fps": f"{trainer.fps:.0f}", "updates": trainer.update_step}
+        if trainer.last_train_return is not None:
+            postfix["return"] = f"{trainer.last_train_return:.1f}"
+        if trainer.last_eval_return is not None:
+            postfix["eval"] = f"{trainer.last_eval_return:.1f}"
+        return postfix
 
     def on_env_step(self, trainer: Any) -> None:
         if trainer.env_step - self.shown >= self.refresh_every or trainer.env_step >= trainer.steps:
             self.bar.update(trainer.env_step - self.shown)
             self.shown = trainer.env_step
-            postfix = {"fps": f"{trainer.fps:.0f}", "updates": trainer.update_step}
-            if trainer.last_train_return is not None:
-                postfix["return"] = f"{trainer.last_train_return:.1f}"
-            if trainer.last_eval_return is not None:
-                postfix["eval"] = f"{trainer.last_eval_return:.1f}"
-            self.bar.set_postfix(postfix, refresh=False)
+            self.bar.set_postfix(self._postfix(trainer), refresh=False)
+        if trainer.env_step - self.logged >= self.log_every * trainer.steps or trainer.env_step >= trainer.steps:
+            self.logged = trainer.env_step
+            left = (trainer.steps - trainer.env_step) / trainer.fps if trainer.fps > 0 else float("nan")
+            fields = ", ".join(f"{k} {v}" for k, v in self._postfix(trainer).items())
+            log.info(f"env step {trainer.env_step}/{trainer.steps} ({trainer.env_step / trainer.steps:.0%}): "
+                     f"{fields}, ETA {left / 60:.0f} min")
 
     def on_fit_end(self, trainer: Any) -> None:
         if self.bar is not None:

@@ -6,6 +6,8 @@ group option or key into one line with close matches; `validate` checks values; 
 
 from __future__ import annotations
 
+import difflib
+import importlib.util
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -38,6 +40,15 @@ MUST_MATCH_ON_RESUME = ["task", "background", "env.size", "env.action_repeat", "
                         "env.camera", "model", "objective", "behavior", "seed"]
 # Per stored frame besides the pixels: action (float32 × up to 12 dims), reward, two flags, npz overhead.
 FRAME_OVERHEAD_BYTES = 64
+
+
+def suggest(name: str, valid: list[str] | tuple[str, ...], n: int = 3) -> str:
+    """' (did you mean: a, b?)' for `name`, ignoring case (objective=BTRL -> btrl), or '' when none is close."""
+    same = [v for v in valid if v.lower() == name.lower()]
+    by_lower = {v.lower(): v for v in valid}
+    close = difflib.get_close_matches(name.lower(), list(by_lower), n=n, cutoff=0.6)
+    matches = same or [by_lower[m] for m in close]
+    return f" (did you mean: {', '.join(matches)}?)" if matches else ""
 
 
 def _select(cfg: DictConfig, key: str) -> Any:
@@ -79,6 +90,13 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"trainer.batch_length ({cfg.trainer.batch_length}) is longer than an episode "
                           f"({frames} frames = env.episode_length / env.action_repeat + 1)")
     _check_task_and_background(cfg)
+    _check_loggers(cfg)
+
+
+def _check_loggers(cfg: DictConfig) -> None:
+    for name, node in (_select(cfg, "logger") or {}).items():
+        if node is not None and name == "wandb" and importlib.util.find_spec("wandb") is None:
+            raise ConfigError("logger=wandb needs the wandb package: pip install 'btrl[wandb]'")
 
 
 def _check_task_and_background(cfg: DictConfig) -> None:
@@ -206,8 +224,10 @@ def check_overrides(args: list[str], conf_dir: Path = CONF_DIR) -> DictConfig | 
                       else [override.value()])
             for value in values:
                 if isinstance(value, str) and value not in groups[key]:
-                    raise ConfigError(f"unknown {key} {value!r}{close_matches(value, groups[key])}; "
-                                      f"valid: {', '.join(groups[key])}")
+                    hint = ("; any other dm_control task: task.name=<domain_task>, e.g. task.name=finger_spin"
+                            if key == "task" else "")
+                    raise ConfigError(f"unknown {key} {value!r}{suggest(value, groups[key])}; "
+                                      f"valid: {', '.join(groups[key])}{hint}")
             structural.append(f"{key}={values[0]}" if override.is_sweep_override() else text)
         elif override.is_add() or override.is_force_add() or override.is_delete():
             structural.append(text)
@@ -227,8 +247,10 @@ def check_overrides(args: list[str], conf_dir: Path = CONF_DIR) -> DictConfig | 
         for key in plain_keys:
             if not _has_key(base, key):
                 valid = sorted(set(_dotted_keys(base)))
-                raise ConfigError(f"unknown config key {key!r}{close_matches(key, valid)}; to add a new key "
-                                  f"write +{key}=...")
+                # A bare last part (steps=1000) means the keys that end in it (trainer.steps).
+                ending = [k for k in valid if k.endswith("." + key)]
+                hint = f" (did you mean: {', '.join(ending[:3])}?)" if ending else suggest(key, valid)
+                raise ConfigError(f"unknown config key {key!r}{hint}; to add a new key write +{key}=...")
         return composed(structural + plain)
 
 

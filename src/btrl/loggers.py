@@ -1,7 +1,8 @@
-"""Loggers: TensorBoard (scalars, images, videos) and a plain metrics.jsonl that the notebooks read.
+"""Loggers: TensorBoard (scalars, images, videos), a plain metrics.jsonl that the notebooks read, and
+optionally Weights & Biases (`logger=wandb`, `pip install 'btrl[wandb]'`) with the same scalars, images, videos.
 
-Both are safe to resume: entries after the step a run resumes from are dropped, so a restarted run
-never shows a step twice.
+TensorBoard and jsonl are safe to resume: entries after the step a run resumes from are dropped, so a
+restarted run never shows a step twice. W&B continues the same W&B run (its id is kept in the run directory).
 """
 
 from __future__ import annotations
@@ -74,6 +75,24 @@ def _gif_bytes(video: np.ndarray, fps: int) -> bytes:
     return buffer.getvalue()
 
 
+def write_mp4(path: str | Path, video: np.ndarray, fps: int = 20) -> Path:
+    """Write (T, H, W, 3) uint8 RGB frames as an .mp4 (OpenCV's mp4v codec); returns the path."""
+    import cv2
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    t, h, w, _ = video.shape
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    if not writer.isOpened():
+        raise OSError(f"OpenCV cannot write {path}")
+    try:
+        for frame in video:
+            writer.write(np.ascontiguousarray(frame[..., ::-1]))  # OpenCV wants BGR
+    finally:
+        writer.release()
+    return path
+
+
 class TensorBoardLogger:
     """Scalars, images and videos under `<run>/tb`; `purge_step` hides events a resumed run repeats."""
 
@@ -103,6 +122,47 @@ class TensorBoardLogger:
 
     def close(self) -> None:
         self.writer.close()
+
+
+class WandbLogger:
+    """Weights & Biases: the scalars, images and videos TensorBoard gets, against `env_step` as the x axis.
+
+    The W&B run's files live under `<run>/wandb`; its id is kept in `<run>/wandb_id`, so a resumed btrl run
+    continues the same W&B run. `mode`: "online", "offline" (no network; `wandb sync` uploads later) or
+    "disabled"; None leaves it to wandb (WANDB_MODE, then online).
+    """
+
+    def __init__(self, run_dir: str | Path, config: Mapping | None = None, project: str = "btrl",
+                 entity: str | None = None, group: str | None = None, name: str | None = None,
+                 tags: list[str] | tuple[str, ...] = (), mode: str | None = None):
+        import wandb
+
+        run_dir = Path(run_dir)
+        id_file = run_dir / "wandb_id"
+        run_id = id_file.read_text().strip() if id_file.is_file() else wandb.util.generate_id()
+        id_file.write_text(run_id + "\n")
+        self.wandb = wandb
+        self.run = wandb.init(project=project, entity=entity, group=group, name=name or run_dir.name,
+                              tags=list(tags), mode=mode, dir=str(run_dir), id=run_id, resume="allow",
+                              config=dict(config or {}), reinit="create_new")
+        # Env steps on the x axis; wandb's own step only counts calls (a resumed run repeats env steps).
+        self.run.define_metric("env_step")
+        self.run.define_metric("*", step_metric="env_step")
+
+    def log_scalars(self, scalars: Mapping[str, float], step: int) -> None:
+        self.run.log({**{k: float(v) for k, v in scalars.items()}, "env_step": int(step)})
+
+    def log_image(self, tag: str, image: np.ndarray, step: int) -> None:
+        """image: (H, W, 3) uint8."""
+        self.run.log({tag: self.wandb.Image(image), "env_step": int(step)})
+
+    def log_video(self, tag: str, video: np.ndarray, step: int, fps: int = 20) -> None:
+        """video: (T, H, W, 3) uint8, as the same animated GIF TensorBoard gets (no moviepy needed)."""
+        gif = io.BytesIO(_gif_bytes(video, fps))
+        self.run.log({tag: self.wandb.Video(gif, fps=fps, format="gif"), "env_step": int(step)})
+
+    def close(self) -> None:
+        self.run.finish()
 
 
 class Loggers:

@@ -8,6 +8,9 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
+import shlex
+import shutil
 import sys
 import warnings
 from pathlib import Path
@@ -20,9 +23,14 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue
 
-from btrl.config_checks import (check_disk_space, check_overrides, check_run_dir, resume_differences,
-                                validate)
+from btrl.config_checks import (check_disk_space, check_overrides, check_run_dir, config_groups,
+                                resume_differences, validate)
 from btrl.errors import ConfigError
+
+log = logging.getLogger("btrl.train")
+# What experiment=cpu costs, said the same way here, in the README and in conf/experiment/cpu.yaml (tested):
+# the learn check's 50k env steps took 28 min (BTRL) and 36 min (Dreamer) on one core of this project's machine.
+CPU_RUN_TIME = "about 30-45 min on one CPU core"
 
 # A resumed run writes into its own directory and leaves the .hydra files of its first start alone.
 OmegaConf.register_new_resolver("btrl_run_dir", lambda resume, default: resume or default, replace=True)
@@ -49,7 +57,17 @@ def _instantiate(node: DictConfig, **kwargs):
         raise ConfigError(str(error).strip().splitlines()[0]) from error
 
 
-def build(cfg: DictConfig, run_dir: Path):
+def _job_label(cfg: DictConfig) -> str | None:
+    """'job 3: btrl cheetah_run s1' for a multirun job (its progress bar and log say which job), else None."""
+    from hydra.types import RunMode
+
+    hydra_cfg = HydraConfig.get()
+    if hydra_cfg.mode != RunMode.MULTIRUN:
+        return None
+    return f"job {hydra_cfg.job.num}: {hydra_cfg.runtime.choices.get('objective')} {cfg.task.name} s{cfg.seed}"
+
+
+def build(cfg: DictConfig, run_dir: Path, label: str | None = None):
     """Environments, agent, replay, trainer and loggers for `cfg`; nothing has stepped yet."""
     from btrl.callbacks import load_checkpoint
     from btrl.collect import env_factories, vector_env
@@ -62,7 +80,7 @@ def build(cfg: DictConfig, run_dir: Path):
 
     # The parts that need no simulator first, so their bad input fails before an EGL context exists.
     callbacks = [_instantiate(c) for c in cfg.callbacks.values() if c is not None]
-    trainer = _instantiate(cfg.trainer, _partial_=True)(device=cfg.device, callbacks=callbacks)
+    trainer = _instantiate(cfg.trainer, _partial_=True)(device=cfg.device, callbacks=callbacks, label=label)
     envs = []
     try:
         # Training envs as a vector env: one in this process, or trainer.num_envs worker processes.
@@ -82,6 +100,12 @@ def build(cfg: DictConfig, run_dir: Path):
         resume_step = checkpoint["counters"]["env_step"] if checkpoint else (0 if cfg.resume else None)
         loggers = Loggers([TensorBoardLogger(run_dir / "tb", resume_step),
                            JsonlLogger(run_dir / "metrics.jsonl", resume_step)])
+        envs.append(loggers)  # closed on a failure below
+        run_config = OmegaConf.to_container(cfg, resolve=True)
+        for node in cfg.logger.values():  # logger=wandb
+            if node is not None:
+                loggers.loggers.append(_instantiate(node)(run_dir=run_dir, config=run_config))
+        envs.pop()
     except BaseException:
         for opened in envs:
             opened.close()
@@ -95,37 +119,68 @@ def _quiet_third_party_logs() -> None:
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
 
 
+def _remove_stray_run_dir(run_dir: Path) -> None:
+    """After a config error, remove what this start made (.hydra/, train.log, ...) if nothing else is there."""
+    made = {".hydra", "train.log", "run.json", "episodes", "tb", "metrics.jsonl", "wandb", "wandb_id"}
+    if not run_dir.is_dir() or any(p.name not in made for p in run_dir.iterdir()):
+        return
+    if any((run_dir / "episodes").glob("*.npz")) if (run_dir / "episodes").is_dir() else False:
+        return
+    logging.shutdown()  # closes train.log
+    shutil.rmtree(run_dir, ignore_errors=True)
+    parent = run_dir.parent
+    if re.fullmatch(r"\d{4}-\d{2}-\d{2}", parent.name) and not any(parent.iterdir()):
+        parent.rmdir()  # the date folder of the default runs/<date>/<time>_... layout, if now empty
+
+
+def resume_command(run_dir: Path) -> str:
+    """The command that continues a run: its saved overrides are reloaded, so nothing else is needed."""
+    return f"btrl-train resume={shlex.quote(str(run_dir))}"
+
+
 def run(cfg: DictConfig) -> Path:
     """Validate, build and train; returns the run directory."""
     from btrl.trainer import seed_everything
 
     _quiet_third_party_logs()
-    validate(cfg)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    if cfg.resume:
-        run_dir = Path(cfg.resume)
-        _resume_config(run_dir, cfg)
-    check_disk_space(cfg, run_dir)
-    if not torch.cuda.is_available() and cfg.device == "auto" and cfg.model.deter >= 200:
-        print("btrl: no GPU found; a full-size run wants one. For a small model sized for a CPU (about an "
-              "hour), add experiment=cpu.", file=sys.stderr)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "run.json").write_text(json.dumps({
-        "objective": HydraConfig.get().runtime.choices.get("objective"), "task": cfg.task.name,
-        "background": str(cfg.background.source), "seed": cfg.seed}) + "\n")
-    seed_everything(cfg.seed)  # before build: the initial weights come from torch's RNG
-    trainer, agent, train_env, eval_env, replay, loggers, checkpoint = build(cfg, run_dir)
-    trainer.set_seed(cfg.seed)
     try:
-        trainer.fit(agent, train_env, eval_env, replay, loggers, run_dir,
-                    action_repeat=cfg.env.action_repeat, checkpoint=checkpoint)
-    finally:
-        loggers.close()
-        train_env.close()
-        eval_env.close()
-    stopped = f"stopped by a signal (continue with resume={run_dir}); " if trainer.should_stop else ""
-    print(f"btrl: {stopped}run directory {run_dir} (env steps {trainer.env_step}, updates {trainer.update_step}, "
-          f"episodes {trainer.episodes})")
+        validate(cfg)
+        if cfg.resume:
+            run_dir = Path(cfg.resume)
+            _resume_config(run_dir, cfg)
+        check_disk_space(cfg, run_dir)
+        if not torch.cuda.is_available() and cfg.device == "auto" and cfg.model.deter >= 200:
+            print("btrl: no GPU found; a full-size run wants one. For a small model sized for a CPU "
+                  f"({CPU_RUN_TIME} for its 50k env steps), add experiment=cpu.", file=sys.stderr)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "run.json").write_text(json.dumps({
+            "objective": HydraConfig.get().runtime.choices.get("objective"), "task": cfg.task.name,
+            "background": str(cfg.background.source), "seed": cfg.seed}) + "\n")
+        seed_everything(cfg.seed)  # before build: the initial weights come from torch's RNG
+        trainer, agent, train_env, eval_env, replay, loggers, checkpoint = build(cfg, run_dir, _job_label(cfg))
+    except ConfigError:
+        if not cfg.resume:
+            _remove_stray_run_dir(run_dir)
+        raise
+    log.info(f"run directory {run_dir}: {HydraConfig.get().runtime.choices.get('objective')} on "
+             f"{cfg.task.name} ({cfg.background.source} background), seed {cfg.seed}, {cfg.trainer.steps} env steps")
+    trainer.set_seed(cfg.seed)
+    # Handlers from here to the end: a second Ctrl-C during the final checkpoint or the teardown stops at once.
+    with trainer.stop_on_signals():
+        try:
+            trainer.fit(agent, train_env, eval_env, replay, loggers, run_dir,
+                        action_repeat=cfg.env.action_repeat, checkpoint=checkpoint)
+        finally:
+            loggers.close()
+            train_env.close()
+            eval_env.close()
+    stopped = (f"stopped by a signal (continue with: {resume_command(run_dir)}); " if trainer.should_stop
+               else "")
+    message = (f"{stopped}run directory {run_dir} (env steps {trainer.env_step}, updates {trainer.update_step}, "
+               f"episodes {trainer.episodes})")
+    log.info(message)
+    print(f"btrl: {message}")
     return run_dir
 
 
@@ -149,6 +204,76 @@ def _hydra_main(cfg: DictConfig) -> None:
         _fail(error)
     except MissingMandatoryValue as error:
         _fail(ConfigError(f"{error.full_key} is not set (give {error.full_key}=...)"))
+    except KeyboardInterrupt:  # a second stop signal
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        run_dir = cfg.resume or HydraConfig.get().runtime.output_dir
+        print(f"\nbtrl: stopped at once by a second signal; the last checkpoint in {run_dir}/checkpoints is "
+              f"kept (continue with: {resume_command(Path(run_dir))})", file=sys.stderr)
+        sys.exit(130)
+
+
+def _override_key(text: str) -> str:
+    """The key or group an override sets (`+a.b=1` -> `a.b`), or the text itself when it does not parse."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        return OverridesParser.create().parse_override(text).key_or_group
+    except HydraException:
+        return text
+
+
+def with_saved_overrides(args: list[str]) -> list[str]:
+    """`resume=<run>` alone continues the run as it was started: its saved overrides come first, then the
+    ones given beside `resume=` replace those of the same key (and are checked as any resume is)."""
+    if "-m" in args or "--multirun" in args:
+        return args
+    resume = [a.split("=", 1)[1] for a in args if a.startswith("resume=")]
+    if not resume or resume[-1] in ("", "null"):
+        return args
+    saved_file = check_run_dir(resume[-1]) / ".hydra" / "overrides.yaml"
+    saved = [str(o) for o in (OmegaConf.load(saved_file) if saved_file.is_file() else [])]
+    given = {_override_key(a): a for a in args if not a.startswith("-")}
+    merged, replaced = [], set()
+    for text in saved:
+        key = _override_key(text)
+        if key == "resume" or key.split(".")[0].split("/")[0] == "hydra":
+            continue  # the run directory is the resumed one; launcher settings are the sweep's
+        if key in given:
+            new = given[key]
+            # `+key=v` added the key at the first start; `key=v` now sets the same key.
+            merged.append("+" + new if text.startswith("+") and not new.startswith(("+", "~")) else new)
+            replaced.add(key)
+        else:
+            merged.append(text)
+    return merged + [a for a in args if a.startswith("-") or _override_key(a) not in replaced]
+
+
+def with_suite_tasks(args: list[str]) -> list[str]:
+    """`task=<domain_task>` without a preset in conf/task/ (e.g. task=finger_spin) means task.name=<it>."""
+    if "-m" in args or "--multirun" in args:  # a sweep's task values go to the task group (check_overrides)
+        return args
+    from btrl.envs.dmc import resolve_task
+
+    presets = config_groups().get("task", [])
+    out = []
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if key == "task" and sep and value not in presets and re.fullmatch(r"[a-z0-9]+_[a-z0-9_]+", value):
+            try:
+                resolve_task(value)
+            except ConfigError:
+                pass  # not a suite task either: check_overrides names the presets and close matches
+            else:
+                arg = f"task.name={value}"
+        out.append(arg)
+    return out
+
+
+def expand_args(args: list[str]) -> list[str]:
+    """btrl-train's command line as Hydra gets it: a resume's saved overrides, suite tasks as task.name."""
+    return with_suite_tasks(with_saved_overrides(args))
 
 
 def precheck(args: list[str]) -> None:
@@ -164,9 +289,11 @@ def precheck(args: list[str]) -> None:
 def main() -> None:
     """Console script `btrl-train`."""
     try:
-        precheck(sys.argv[1:])
+        args = expand_args(sys.argv[1:])
+        precheck(args)
     except ConfigError as error:
         _fail(error)
+    sys.argv[1:] = args
     _hydra_main()
 
 

@@ -8,6 +8,7 @@ All schedules count environment frames (action repeat included), as papers repor
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import random
 import signal
@@ -21,6 +22,8 @@ import torch
 from torch import Tensor
 
 from btrl.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 
 class NonFiniteError(RuntimeError):
@@ -47,7 +50,7 @@ class Trainer:
     def __init__(self, steps: int = 500_000, prefill: int = 5000, train_every: int = 1000,
                  train_ratio: float = 0.1, pretrain: int = 0, batch_size: int = 50, batch_length: int = 50,
                  log_every: int = 100, precision: str = "32", max_nonfinite: int = 10,
-                 num_envs: int = 1, device: str = "auto", callbacks: Iterable[Any] = ()):
+                 num_envs: int = 1, device: str = "auto", callbacks: Iterable[Any] = (), label: str | None = None):
         for name, value in {"steps": steps, "train_every": train_every, "batch_size": batch_size,
                             "batch_length": batch_length, "log_every": log_every,
                             "max_nonfinite": max_nonfinite, "num_envs": num_envs}.items():
@@ -66,6 +69,7 @@ class Trainer:
         self.precision, self.max_nonfinite, self.num_envs = precision, max_nonfinite, num_envs
         self.device = resolve_device(device)
         self.callbacks = list(callbacks)
+        self.label = label  # e.g. "job 3: btrl cheetah_run s1" in a multirun: names the progress bar
         # Counters saved in checkpoints.
         self.env_step = 0
         self.update_step = 0
@@ -78,8 +82,9 @@ class Trainer:
         self.last_train_return: float | None = None
         self.last_eval_return: float | None = None
         self.last_eval_frames: np.ndarray | None = None
-        self.fps = 0.0
+        self.fps = 0.0  # env steps per second since this fit started (a resume starts a new count)
         self._seed = 0
+        self._handling_signals = False
 
     # ----------------------------------------------------------------------------------- the loop
     def fit(self, agent: torch.nn.Module, train_envs: Any, eval_env: Any, replay: Any, loggers: Any,
@@ -100,21 +105,22 @@ class Trainer:
         if checkpoint is not None:
             self.load_state_dict(checkpoint)
         self._call("on_fit_start")
-        self._fps_clock = (time.perf_counter(), self.env_step)
+        self._fps_clock = self._fit_clock = (time.perf_counter(), self.env_step)
         self.crashed = False
-        try:
-            with self._stop_on_signals():
+        # The handlers stay installed through on_fit_end, so a second signal stops at once wherever it comes.
+        with self.stop_on_signals():
+            try:
                 while self.env_step < self.steps and not self.should_stop:
                     self._collect_step(random_action=self.env_step < self.prefill)
                     if self._updates_due_now():
                         self._train_burst()
                     self._call("on_env_step")
-        except BaseException:
-            self.crashed = True  # callbacks must not overwrite the last good checkpoint
-            raise
-        finally:
-            self._call("on_fit_end")
-            self.loggers.flush()
+            except BaseException:
+                self.crashed = True  # callbacks must not overwrite the last good checkpoint
+                raise
+            finally:
+                self._call("on_fit_end")
+                self.loggers.flush()
 
     def _updates_due_now(self) -> bool:
         """Bursts of updates every `train_every` env steps, the first right after prefill."""
@@ -142,6 +148,8 @@ class Trainer:
         """One step of every training env (uniform random actions during prefill)."""
         finished = self.collector.step(random_action=random_action)
         self.env_step += self.frames_per_step
+        start_time, start_step = self._fit_clock
+        self.fps = (self.env_step - start_step) / max(time.perf_counter() - start_time, 1e-9)
         for episode in finished:
             self._finish_episode(episode)
 
@@ -151,11 +159,11 @@ class Trainer:
         self.last_train_return = float(episode["reward"].sum())
         now = time.perf_counter()
         start_time, start_step = self._fps_clock
-        self.fps = (self.env_step - start_step) / max(now - start_time, 1e-9)
+        episode_fps = (self.env_step - start_step) / max(now - start_time, 1e-9)  # updates included
         self._fps_clock = (now, self.env_step)
         self.loggers.log_scalars({"train/return": self.last_train_return,
                                   "train/length": len(episode["reward"]) - 1,
-                                  "train/episodes": self.episodes, "env/fps": self.fps,
+                                  "train/episodes": self.episodes, "env/fps": episode_fps,
                                   "replay/frames": self.replay.num_frames}, self.env_step)
         self._call("on_episode_end")
 
@@ -222,13 +230,19 @@ class Trainer:
     # ------------------------------------------------------------------------------- evaluation
     @torch.no_grad()
     def evaluate(self, episodes: int, record: bool = False) -> dict[str, float]:
-        """Returns of `episodes` episodes on the eval videos with the actor's mode; frames of the first."""
+        """Returns of `episodes` episodes on the eval videos with the actor's mode; frames of the first.
+
+        A stop signal abandons the evaluation at once: nothing is logged (a partial evaluation is no row).
+        """
         returns, frames = [], []
         for i in range(episodes):
             obs, _ = self.eval_env.reset(seed=None)
             state = self.agent.initial_state(1, self.device)
             total, done = 0.0, False
             while not done:
+                if self.should_stop:
+                    log.info(f"env step {self.env_step}: evaluation abandoned by the stop signal")
+                    return {}
                 if record and i == 0:
                     frames.append(obs)
                 obs_t = torch.as_tensor(obs, device=self.device)[None]
@@ -242,6 +256,8 @@ class Trainer:
         result = {"eval/return": self.last_eval_return, "eval/return_std": float(np.std(returns)),
                   "eval/episodes": float(episodes)}
         self.loggers.log_scalars(result, self.env_step)
+        log.info(f"env step {self.env_step}: eval return {self.last_eval_return:.1f} ± {np.std(returns):.1f} "
+                 f"({episodes} episodes)")
         return result
 
     # ------------------------------------------------------------------------------- checkpoints
@@ -281,13 +297,22 @@ class Trainer:
                 method(self, **kwargs)
 
     @contextlib.contextmanager
-    def _stop_on_signals(self):
-        """SIGINT/SIGTERM finish the current step, then stop with a final checkpoint."""
+    def stop_on_signals(self):
+        """SIGINT/SIGTERM: stop after the current step (or update) with a final checkpoint; a second: at once.
+
+        Re-entrant: `fit` installs the handlers itself; the entry point wraps fit and the teardown after it.
+        """
+        if self._handling_signals:
+            yield
+            return
+
         def request_stop(signum, frame):
             if self.should_stop:  # a second signal means: stop now
                 raise KeyboardInterrupt
             self.should_stop = True
-            print(f"\nbtrl: got signal {signum}; stopping after this step with a checkpoint", flush=True)
+            print(f"\nbtrl: got signal {signum}; stopping now with a checkpoint (a second signal stops at once, "
+                  "without one)", flush=True)
+            log.info(f"env step {self.env_step}: got signal {signum}; stopping with a checkpoint")
 
         previous = {}
         try:
@@ -295,8 +320,10 @@ class Trainer:
                 previous[sig] = signal.signal(sig, request_stop)
         except ValueError:  # not the main thread (e.g. some launchers): no handlers
             pass
+        self._handling_signals = True
         try:
             yield
         finally:
+            self._handling_signals = False
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
