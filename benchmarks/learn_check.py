@@ -1,77 +1,147 @@
-"""Does it learn? BTRL and Dreamer at `experiment=cpu` on cartpole_swingup against a random policy.
+"""Does it learn? Objectives × behaviours × seeds × backgrounds at `experiment=cpu` on cartpole_swingup.
 
-`make learn-check` (run by hand, not a test; 25-35 min per objective on one core, both at once with --parallel).
-Each objective trains in turn through the real CLI into <out>/<objective>; a random policy is scored on the
-same eval env (the runs' own config: eval videos, same seed offset as the trainer's eval env). Prints each
-objective's final eval return (mean of its last 2 evaluations) against random, with the ratio (goal >= 3), and writes
-<out>/learn_check.png (curves, random dotted) and <out>/learn_check.json. Exit status 1 if any objective
-misses the goal.
+`make learn-check` (run by hand, not a test; 25-35 min per run on one core). Every combination trains through
+the real CLI into <out>/<objective>_<behavior>_<background>_s<seed>; with --parallel up to --jobs runs (default:
+one per core) train at once, one thread each, each logging to <run>.log. A random policy is scored once per
+task and background on the runs' eval env (>= --random-episodes episodes) and cached with its episode count
+and 95% interval in benchmarks/random_baseline.json. Prints, per objective, behaviour and background: the
+per-seed finals (mean of the last 2 evaluations), their mean, IQM and 95% bootstrap intervals over seeds, each
+against random (goal: every seed >= 3x random), and the share of evaluations on the 70-77 plateau of a constant
+saturated action. Writes <out>/learn_check.png (curves), <out>/learn_check_finals.png (finals per seed) and
+<out>/learn_check.json. Exit status 1 if any seed misses the goal.
 
-  python benchmarks/learn_check.py                                    # the real check
-  python benchmarks/learn_check.py --experiment smoke --steps 400     # seconds: does the script work
-  python benchmarks/learn_check.py --parallel --steps 40000           # both at once, one core each
-  python benchmarks/learn_check.py --no-train                         # score and plot existing runs
-  python benchmarks/learn_check.py --background none --out runs/lc_clean   # clean DMC: the agent alone
+  python benchmarks/learn_check.py                                          # btrl and dreamer, seed 0, natural
+  python benchmarks/learn_check.py --objectives dreamer --behaviors dreamer_v1 dreamer_v3 \\
+      --seeds 0 1 2 --background none --parallel --out runs/lc_v3_clean      # 6 runs, one per core
+  python benchmarks/learn_check.py --random-only --random-episodes 100      # score and cache the baseline only
+  python benchmarks/learn_check.py --no-train --out runs/lc_v3_clean ...    # score and plot existing runs
+  python benchmarks/learn_check.py --experiment smoke --steps 400           # seconds: does the script work
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import shutil
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+import pandas as pd
+from omegaconf import DictConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK, GOAL, LAST_EVALS = "cartpole_swingup", 3.0, 2
+# The return of a constant, saturated action on cartpole_swingup: where a stuck actor's evaluations land.
+PLATEAU = (70.0, 77.0)
+RANDOM_CACHE = ROOT / "benchmarks" / "random_baseline.json"
+RANDOM_SEED = 0
 
 
-def train(run_dirs: dict[str, Path], args: argparse.Namespace) -> dict[str, float]:
-    """Fresh runs through `python -m btrl.train` (old run directories are removed); seconds per objective.
+@dataclass(frozen=True)
+class Run:
+    """One training run of the check."""
 
-    One after another with every core each, or with --parallel all at once, each with its share of the cores.
+    objective: str
+    behavior: str
+    background: str
+    seed: int
+    out: Path
+
+    @property
+    def name(self) -> str:
+        return f"{self.objective}_{self.behavior}_{self.background}_s{self.seed}"
+
+    @property
+    def dir(self) -> Path:
+        return self.out / self.name
+
+    @property
+    def group(self) -> tuple[str, str, str]:
+        return self.objective, self.behavior, self.background
+
+    def command(self, args: argparse.Namespace) -> list[str]:
+        command = [sys.executable, "-m", "btrl.train", f"experiment={args.experiment}",
+                   f"objective={self.objective}", f"behavior={self.behavior}", f"task={TASK}",
+                   f"background={self.background}", f"seed={self.seed}", f"hydra.run.dir={self.dir}"]
+        return command + ([f"trainer.steps={args.steps}"] if args.steps else []) + list(args.extra)
+
+
+def plan(args: argparse.Namespace, out: Path) -> list[Run]:
+    """Every objective × behaviour × background × seed."""
+    return [Run(o, b, bg, s, out) for o, b, bg, s in
+            itertools.product(args.objectives, args.behaviors, args.background, args.seeds)]
+
+
+# ------------------------------------------------------------------------------------------- training
+def train(runs: list[Run], args: argparse.Namespace) -> dict[Path, float]:
+    """Fresh runs through `python -m btrl.train` (old run directories are removed); seconds per run.
+
+    One after another with every core, or with --parallel up to `args.jobs` at once, one thread each.
     """
-    threads = max(1, (os.cpu_count() or 1) // len(run_dirs)) if args.parallel else None
+    jobs = max(1, min(args.jobs, len(runs))) if args.parallel else 1
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    if threads:
-        env["OMP_NUM_THREADS"] = str(threads)
-    jobs = {}
-    for objective, run_dir in run_dirs.items():
-        if run_dir.exists():
-            shutil.rmtree(run_dir)  # a leftover replay or checkpoint would turn this into a resume
-        command = [sys.executable, "-m", "btrl.train", f"experiment={args.experiment}", f"objective={objective}",
-                   f"task={TASK}", f"background={args.background}", f"hydra.run.dir={run_dir}"]
-        command += [f"trainer.steps={args.steps}"] if args.steps else []
-        command += args.extra
-        print("$", " ".join(command), flush=True)
-        start = time.perf_counter()
-        proc = subprocess.Popen(command, cwd=ROOT, env=env)
-        jobs[objective] = (proc, start)
-        if not args.parallel:
-            jobs[objective] = (proc.wait(), time.perf_counter() - start)
-    seconds = {}
-    for objective, (proc, start) in jobs.items():
-        if args.parallel:
-            proc, start = proc.wait(), time.perf_counter() - start
-        if proc != 0:
-            raise SystemExit(f"learn_check: the {objective} run failed (exit {proc})")
-        seconds[objective] = start
+    if args.parallel:
+        env["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // jobs))
+    queue, running, seconds = list(runs), {}, {}
+    while queue or running:
+        while queue and len(running) < jobs:
+            run = queue.pop(0)
+            if run.dir.exists():
+                shutil.rmtree(run.dir)  # a leftover replay or checkpoint would turn this into a resume
+            command = run.command(args)
+            print("$", " ".join(command), flush=True)
+            log = open(run.out / f"{run.name}.log", "w") if args.parallel else None  # noqa: SIM115
+            proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT if log else None)
+            running[run] = (proc, time.perf_counter(), log)
+        time.sleep(1.0 if args.parallel else 0.0)
+        for run, (proc, start, log) in list(running.items()):
+            if (code := proc.wait() if not args.parallel else proc.poll()) is None:
+                continue
+            del running[run]
+            if log:
+                log.close()
+            if code != 0:
+                for other, _, _ in running.values():
+                    other.terminate()
+                where = f"; see {run.out / (run.name + '.log')}" if log else ""
+                raise SystemExit(f"learn_check: the {run.name} run failed (exit {code}){where}")
+            seconds[run.dir] = time.perf_counter() - start
+            print(f"done: {run.name} in {seconds[run.dir] / 60:.1f} min", flush=True)
     return seconds
 
 
-def random_returns(cfg: DictConfig, episodes: int) -> list[float]:
-    """Returns of uniform random actions on the eval env the run `cfg` was evaluated on."""
+def run_seconds(run_dir: Path) -> float:
+    """Seconds the run's metrics file spans (for runs trained earlier)."""
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return float(json.loads(lines[-1])["time"]) if lines else 0.0
+
+
+# ------------------------------------------------------------------------------------ random baseline
+def eval_config(experiment: str, background: str, extra: list[str]) -> DictConfig:
+    """The config a run of the check would have (its eval env is what the random policy is scored on)."""
+    from hydra import compose, initialize_config_dir
+
+    import btrl.train  # noqa: F401  (registers the resolvers the config uses)
+    from btrl.config_checks import CONF_DIR
+
+    overrides = [f"experiment={experiment}", f"task={TASK}", f"background={background}", *extra]
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3", job_name="learn_check"):
+        return compose(config_name="config", overrides=overrides)
+
+
+def random_returns(cfg: DictConfig, episodes: int, seed: int = RANDOM_SEED) -> list[float]:
+    """Returns of uniform random actions on the eval env of `cfg` (the trainer's eval env seed offset)."""
     from btrl.envs import make_env
 
-    env = make_env(task=cfg.task.name, background=cfg.background.source, split="eval", seed=cfg.seed + 10_000,
+    env = make_env(task=cfg.task.name, background=cfg.background.source, split="eval", seed=seed + 10_000,
                    mask=cfg.background.mask, grayscale=cfg.background.grayscale, **cfg.env)
-    env.action_space.seed(cfg.seed)
+    env.action_space.seed(seed)
     returns = []
     try:
         for _ in range(episodes):
@@ -87,87 +157,217 @@ def random_returns(cfg: DictConfig, episodes: int) -> list[float]:
     return returns
 
 
-def run_config_time(run_dir: Path) -> float:
-    """Seconds the run's metrics file spans (for runs trained earlier)."""
-    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
-    return json.loads(lines[-1])["time"] if lines else 0.0
+def baseline_key(cfg: DictConfig) -> str:
+    """What the random policy's return depends on: task, background (source, mask) and the env's settings."""
+    return (f"{cfg.task.name}|{cfg.background.source}|{cfg.background.mask}|gray={cfg.background.grayscale}"
+            f"|repeat={cfg.env.action_repeat}|length={cfg.env.episode_length}|size={cfg.env.size}")
 
 
-def run_config(run_dir: Path) -> DictConfig:
-    return OmegaConf.load(run_dir / ".hydra" / "config.yaml")
+def random_baseline(cfg: DictConfig, episodes: int, cache: Path = RANDOM_CACHE, rescore: bool = False) -> dict:
+    """The random policy's mean return with its 95% bootstrap interval: cached, scored when missing or short."""
+    from btrl.analysis import bootstrap_mean_band
+
+    key = baseline_key(cfg)
+    table = json.loads(cache.read_text()) if cache.exists() else {}
+    entry = table.get(key)
+    if entry and entry["episodes"] >= episodes and not rescore:
+        return entry
+    start = time.perf_counter()
+    returns = random_returns(cfg, episodes)
+    mean, low, high, _ = bootstrap_mean_band(np.asarray(returns), seed=RANDOM_SEED)
+    entry = {"episodes": len(returns), "mean": float(mean[0]), "std": float(np.std(returns)),
+             "ci95": [float(low[0]), float(high[0])], "seed": RANDOM_SEED,
+             "seconds": round(time.perf_counter() - start, 1), "returns": [round(r, 3) for r in returns]}
+    table = json.loads(cache.read_text()) if cache.exists() else {}  # re-read: another check may have written
+    table[key] = entry
+    cache.write_text(json.dumps(dict(sorted(table.items())), indent=1) + "\n")
+    return entry
 
 
-def summarise(run_dirs: dict[str, Path], random: list[float], seconds: dict[str, float], background: str) -> dict:
-    """Final return per objective (mean of its last evals) and its ratio to the random policy's mean."""
-    from btrl.analysis import final_returns, load_runs
+# ------------------------------------------------------------------------------------------ statistics
+def run_rows(evals: pd.DataFrame, runs: list[Run], random_mean: float) -> pd.DataFrame:
+    """One row per run from its eval returns (columns run, step, return): final, plateau share, goal."""
+    rows = []
+    for run in runs:
+        curve = evals[evals["run"] == str(run.dir)].sort_values("step")
+        if curve.empty:
+            raise SystemExit(f"learn_check: no evaluations in {run.dir}")
+        values = curve["return"].to_numpy(float)
+        on_plateau = (values >= PLATEAU[0]) & (values <= PLATEAU[1])
+        final = float(values[-LAST_EVALS:].mean())
+        rows.append({"objective": run.objective, "behavior": run.behavior, "background": run.background,
+                     "seed": run.seed, "run_dir": str(run.dir), "env_steps": int(curve["step"].iat[-1]),
+                     "evals": values.round(1).tolist(), "final_return": final,
+                     "ratio_to_random": final / random_mean if random_mean > 0 else float("nan"),
+                     "plateau_share": float(on_plateau.mean()),
+                     "last_evals_on_plateau": bool(on_plateau[-LAST_EVALS:].all())})
+    frame = pd.DataFrame(rows)
+    frame["passed"] = frame["ratio_to_random"] >= GOAL
+    return frame
 
-    finals = final_returns(load_runs(list(run_dirs.values())), last=LAST_EVALS).set_index("run")
-    random_mean = float(np.mean(random))
-    summary = {"task": TASK, "background": background, "goal_ratio": GOAL, "last_evals": LAST_EVALS,
-               "random": {"mean": random_mean, "std": float(np.std(random)), "episodes": len(random)},
-               "objectives": {}}
-    for objective, run_dir in run_dirs.items():
-        final = float(finals.loc[str(run_dir), "return"])
-        ratio = final / random_mean if random_mean > 0 else float("nan")
-        summary["objectives"][objective] = {
-            "run_dir": str(run_dir), "env_steps": int(finals.loc[str(run_dir), "step"]), "final_return": final,
-            "ratio_to_random": ratio, "passed": bool(ratio >= GOAL), "train_seconds": round(seconds[objective], 1)}
-    return summary
+
+def group_summary(rows: pd.DataFrame, random_mean: float, n_boot: int = 2000) -> list[dict]:
+    """Per objective, behaviour and background: finals per seed, mean, IQM, their 95% bootstrap CIs over seeds."""
+    from btrl.analysis import stratified_bootstrap_ci
+
+    groups = []
+    for (objective, behavior, background), group in rows.groupby(["objective", "behavior", "background"], sort=False):
+        group = group.sort_values("seed")
+        finals = group["final_return"].to_numpy(float)
+        stats = {}
+        for metric in ("mean", "iqm"):
+            point, low, high = stratified_bootstrap_ci({TASK: finals}, metric, n_boot=n_boot)
+            stats[metric] = {"return": point, "ci95": [low, high],
+                             "ratio_to_random": point / random_mean, "ratio_ci95": [low / random_mean,
+                                                                                   high / random_mean]}
+        evals = np.concatenate([np.asarray(e, float) for e in group["evals"]])
+        groups.append({"objective": objective, "behavior": behavior, "background": background,
+                       "seeds": group["seed"].tolist(), "finals": finals.round(2).tolist(), **stats,
+                       "seeds_passed": int(group["passed"].sum()),
+                       "plateau_share": float(((evals >= PLATEAU[0]) & (evals <= PLATEAU[1])).mean()),
+                       "seeds_ending_on_plateau": int(group["last_evals_on_plateau"].sum())})
+    return groups
 
 
-def plot(run_dirs: dict[str, Path], random_mean: float, path: Path) -> None:
+def print_summary(groups: list[dict], random: dict[str, dict]) -> None:
+    print(f"\n{TASK}: final = mean of the last {LAST_EVALS} evaluations; goal: every seed >= {GOAL:g}x random; "
+          f"plateau = evaluations in [{PLATEAU[0]:g}, {PLATEAU[1]:g}]")
+    for background, entry in random.items():
+        print(f"random policy ({background}): {entry['mean']:.1f} (95% CI {entry['ci95'][0]:.1f}-"
+              f"{entry['ci95'][1]:.1f}, {entry['episodes']} episodes) -> goal {GOAL * entry['mean']:.1f}")
+    header = (f"{'objective':10s} {'behavior':11s} {'background':10s} {'finals per seed':24s} {'mean [95% CI]':22s} "
+              f"{'IQM [95% CI]':22s} {'x random (mean)':16s} {'>= goal':7s} {'plateau':8s}")
+    print(header)
+    for g in groups:
+        mean, iqm = g["mean"], g["iqm"]
+        finals = ", ".join(f"{f:.1f}" for f in g["finals"])
+        print(f"{g['objective']:10s} {g['behavior']:11s} {g['background']:10s} {finals:24s} "
+              f"{mean['return']:6.1f} [{mean['ci95'][0]:6.1f}, {mean['ci95'][1]:6.1f}] "
+              f"{iqm['return']:6.1f} [{iqm['ci95'][0]:6.1f}, {iqm['ci95'][1]:6.1f}] "
+              f"{mean['ratio_to_random']:4.2f} [{mean['ratio_ci95'][0]:.2f}, {mean['ratio_ci95'][1]:.2f}] "
+              f"{g['seeds_passed']}/{len(g['seeds']):<5d} {100 * g['plateau_share']:5.0f}%  "
+              f"({g['seeds_ending_on_plateau']} seed(s) end on it)")
+
+
+# -------------------------------------------------------------------------------------------- figures
+def label(run: Run, runs: list[Run]) -> str:
+    """Curve label: objective, plus the behaviour when the check compares several."""
+    return f"{run.objective} + {run.behavior}" if len({r.behavior for r in runs}) > 1 else run.objective
+
+
+def plot_curves(runs: list[Run], random: dict[str, dict], path: Path) -> None:
+    """Mean eval return over seeds with its bootstrap band, one panel per background; random dotted, plateau grey."""
     from btrl.analysis import load_runs, plot_returns
 
-    fig = plot_returns(load_runs(list(run_dirs.values())))
-    (ax,) = [ax for ax in fig.axes if ax.get_visible()]  # one task, one panel
-    ax.axhline(random_mean, color="black", ls=":", lw=1.2, label="random policy")
-    for legend in list(fig.legends):  # redraw the figure's legend with the random line in it
+    df = load_runs([r.dir for r in runs])
+    df["objective"] = df["run"].map({str(r.dir): label(r, runs) for r in runs})
+    fig = plot_returns(df)
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    # plot_returns draws one panel per (task, background), sorted; our backgrounds sort the same way.
+    for ax, background in zip(axes, sorted(random)):
+        ax.axhline(random[background]["mean"], color="black", ls=":", lw=1.2, label="random policy")
+        ax.axhspan(*PLATEAU, color="grey", alpha=0.15, lw=0, label="plateau (constant action)")
+    handles = {}
+    for ax in axes:
+        for handle, name in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(name, handle)
+    for legend in list(fig.legends):  # redraw the figure's legend with the new lines in it
         legend.remove()
-    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=3, frameon=False)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncols=3, frameon=False)
     fig.savefig(path, dpi=120, bbox_inches="tight")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def plot_finals(groups: list[dict], random: dict[str, dict], path: Path) -> None:
+    """Per group: each seed's final (dots), the IQM with its 95% interval (bar), random and the goal (lines)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(max(4.0, 1.4 * len(groups) + 1.5), 3.6), layout="constrained")
+    ax = fig.subplots()
+    for i, g in enumerate(groups):
+        low, high = g["iqm"]["ci95"]
+        ax.errorbar(i, g["iqm"]["return"], yerr=[[g["iqm"]["return"] - low], [high - g["iqm"]["return"]]],
+                    fmt="s", color="C0", capsize=4, label="IQM, 95% CI" if i == 0 else None)
+        jitter = np.linspace(-0.12, 0.12, len(g["finals"])) if len(g["finals"]) > 1 else [0.0]
+        ax.scatter(i + np.asarray(jitter), g["finals"], color="C1", s=18, zorder=3,
+                   label="seeds" if i == 0 else None)
+    for n, (background, entry) in enumerate(random.items()):
+        ax.axhline(entry["mean"], color="black", ls=":", lw=1, label=f"random ({background})" if n < 2 else None)
+        ax.axhline(GOAL * entry["mean"], color="black", ls="--", lw=1, label=f"{GOAL:g}x random" if n == 0 else None)
+    ax.axhspan(*PLATEAU, color="grey", alpha=0.15, lw=0, label="plateau")
+    ax.set_xticks(range(len(groups)), [f"{g['objective']}\n{g['behavior']}\n{g['background']}" for g in groups],
+                  fontsize=8)
+    ax.set_ylabel(f"final eval return ({TASK})")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+
+
+# ---------------------------------------------------------------------------------------------- main
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog="\n".join(__doc__.splitlines()[2:]),
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--objectives", nargs="+", default=["btrl", "dreamer"])
+    parser.add_argument("--behaviors", nargs="+", default=["dreamer_v1"], help="behavior= options (dreamer_v1, "
+                        "dreamer_v3)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--background", nargs="+", default=["builtin"], choices=["builtin", "none"],
+                        help="builtin: natural videos; none: clean DMC (tells the agent's faults from the videos')")
     parser.add_argument("--steps", type=int, default=None, help="trainer.steps (default: the experiment's)")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "learn_check")
-    parser.add_argument("--background", default="builtin", choices=["builtin", "none"],
-                        help="builtin: the check; none: clean DMC, to tell the agent from the backgrounds")
     parser.add_argument("--experiment", default="cpu", help="experiment config (smoke: a quick dry run)")
-    # Random returns spread widely (std ≈ 30): on cartpole_swingup the first 5 episodes average 53, the first 10 37.5.
-    parser.add_argument("--random-episodes", type=int, default=20)
-    parser.add_argument("--parallel", action="store_true",
-                        help="train the objectives at once, each with cores / objectives threads")
+    parser.add_argument("--parallel", action="store_true", help="train up to --jobs runs at once, one core each")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="runs at once with --parallel "
+                        "(default: the number of cores)")
+    parser.add_argument("--random-episodes", type=int, default=100,
+                        help="random-policy episodes per background (cached; rescored only if the cache has fewer)")
+    parser.add_argument("--random-cache", type=Path, default=RANDOM_CACHE)
+    parser.add_argument("--rescore-random", action="store_true", help="score the random policy again")
+    parser.add_argument("--random-only", action="store_true", help="only score (and cache) the random baseline")
     parser.add_argument("--no-train", action="store_true", help="only score and plot existing runs in --out")
     parser.add_argument("--extra", nargs="*", default=[], metavar="OVERRIDE", help="more btrl-train overrides")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    random = {}
+    for background in args.background:
+        cfg = eval_config(args.experiment, background, args.extra)
+        random[background] = random_baseline(cfg, args.random_episodes, args.random_cache, args.rescore_random)
+        entry = random[background]
+        print(f"random policy ({background}, {baseline_key(cfg)}): {entry['mean']:.1f} ± {entry['std']:.1f}, "
+              f"95% CI {entry['ci95'][0]:.1f}-{entry['ci95'][1]:.1f} over {entry['episodes']} episodes", flush=True)
+    if args.random_only:
+        return 0
 
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
-    run_dirs = {objective: out / objective for objective in args.objectives}
+    runs = plan(args, out)
     if args.no_train:
-        seconds = {objective: float(run_config_time(d)) for objective, d in run_dirs.items()}
+        missing = [str(r.dir) for r in runs if not (r.dir / "metrics.jsonl").exists()]
+        if missing:
+            raise SystemExit(f"learn_check --no-train: no runs at {', '.join(missing)}")
+        seconds = {r.dir: run_seconds(r.dir) for r in runs}
     else:
-        seconds = train(run_dirs, args)
-    configs = [run_config(d) for d in run_dirs.values()]
-    assert all(c.env == configs[0].env and c.background == configs[0].background for c in configs)
-    random = random_returns(configs[0], args.random_episodes)
-    background = str(configs[0].background.source)
-    summary = summarise(run_dirs, random, seconds, background)
-    summary.update(experiment=args.experiment, steps=args.steps, extra=args.extra)
+        seconds = train(runs, args)
 
-    print(f"\n{TASK} ({background} backgrounds), final eval return = mean of the last {LAST_EVALS} evaluations")
-    print(f"{'random policy':14s} {summary['random']['mean']:9.1f} ± {summary['random']['std']:.1f} "
-          f"({len(random)} episodes)")
-    for objective, row in summary["objectives"].items():
-        verdict = "ok" if row["passed"] else f"below the goal of {GOAL:g}x"
-        print(f"{objective:14s} {row['final_return']:9.1f}   {row['ratio_to_random']:5.2f}x random   {verdict}  "
-              f"({row['env_steps']} env steps, {row['train_seconds'] / 60:.1f} min)")
-    plot(run_dirs, summary["random"]["mean"], out / "learn_check.png")
+    from btrl.analysis import eval_returns, load_runs
+
+    evals = eval_returns(load_runs([r.dir for r in runs])).dropna(subset=["return"])
+    rows = pd.concat([run_rows(evals, [r for r in runs if r.background == bg], random[bg]["mean"])
+                      for bg in args.background], ignore_index=True)
+    rows["train_seconds"] = rows["run_dir"].map({str(d): round(s, 1) for d, s in seconds.items()})
+    groups = [g for bg in args.background
+              for g in group_summary(rows[rows["background"] == bg], random[bg]["mean"])]
+    print_summary(groups, random)
+    plot_curves(runs, random, out / "learn_check.png")
+    plot_finals(groups, random, out / "learn_check_finals.png")
+    summary = {"task": TASK, "goal_ratio": GOAL, "last_evals": LAST_EVALS, "plateau": PLATEAU,
+               "experiment": args.experiment, "steps": args.steps, "extra": args.extra,
+               "random": {bg: {k: v for k, v in e.items() if k != "returns"} for bg, e in random.items()},
+               "groups": groups, "runs": rows.to_dict(orient="records")}
     (out / "learn_check.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"wrote {out / 'learn_check.png'} and {out / 'learn_check.json'}")
-    return 0 if all(row["passed"] for row in summary["objectives"].values()) else 1
+    print(f"wrote {out / 'learn_check.png'}, {out / 'learn_check_finals.png'} and {out / 'learn_check.json'}")
+    return 0 if bool(rows["passed"].all()) else 1
 
 
 if __name__ == "__main__":

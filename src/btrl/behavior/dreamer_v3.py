@@ -183,8 +183,12 @@ class TwoHotCritic(nn.Module):
 
     def loss(self, feat: Tensor, target: Tensor) -> Tensor:
         """Cross-entropy (...,) of the prediction at feat against two_hot(symlog(target))."""
+        return self.cross_entropy(self.logits(feat), target)
+
+    def cross_entropy(self, logits: Tensor, target: Tensor) -> Tensor:
+        """Cross-entropy (...,) of `logits` (..., K) against two_hot(symlog(target)) (target detached)."""
         target = two_hot(symlog(target.detach().float()), self.bins)
-        return -(target * self.logits(feat).log_softmax(-1)).sum(-1)
+        return -(target * logits.log_softmax(-1)).sum(-1)
 
 
 class DreamerV3Behavior(nn.Module):
@@ -280,10 +284,13 @@ class DreamerV3Behavior(nn.Module):
             objective = returns / scale
         actor_loss = -(weight * (objective + self.actor_entropy * entropy)).mean()
 
-        critic_loss = self.critic.loss(states, returns)  # (H, N)
+        logits = self.critic.logits(states)  # (H, N, K): one forward for both targets
         with torch.no_grad():
             slow_value = self.slow_critic(states)
-        critic_loss = (weight * (critic_loss + self.slow_critic_reg * self.critic.loss(states, slow_value))).mean()
+        critic_loss = self.critic.cross_entropy(logits, returns)  # (H, N)
+        # Towards the slow critic's own prediction (2023 critic_slowreg logprob): damps the critic's drift.
+        critic_loss = critic_loss + self.slow_critic_reg * self.critic.cross_entropy(logits, slow_value)
+        critic_loss = (weight * critic_loss).mean()
         self._update_slow_critic()
         return actor_loss, critic_loss, self._metrics(start, returns, reward, value, entropy, scale)
 

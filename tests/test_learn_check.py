@@ -1,0 +1,97 @@
+"""benchmarks/learn_check.py: the statistics over seeds, the cached random baseline, and a dry run of the script."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cli import cli_env
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import learn_check  # noqa: E402
+
+
+def test_help_says_how_to_run_the_grid():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "learn_check.py"), "--help"],
+                          capture_output=True, text=True, check=True, env=cli_env())
+    for word in ("--objectives", "--behaviors", "--seeds", "--background", "--parallel", "--jobs",
+                 "--random-only", "one per core", "dreamer_v3"):
+        assert word in proc.stdout, word
+
+
+def _runs(tmp_path, seeds=(0, 1, 2)):
+    return [learn_check.Run("dreamer", "dreamer_v3", "none", s, tmp_path) for s in seeds]
+
+
+def test_per_seed_finals_mean_iqm_and_plateau_share(tmp_path):
+    from btrl.analysis import iqm, stratified_bootstrap_ci
+
+    runs = _runs(tmp_path)
+    curves = {0: [20, 150, 180, 190], 1: [15, 74, 75, 76], 2: [30, 72, 200, 160]}
+    evals = pd.DataFrame([{"run": str(r.dir), "step": 5000 * (i + 1), "return": v}
+                          for r in runs for i, v in enumerate(curves[r.seed])])
+    rows = learn_check.run_rows(evals, runs, random_mean=50.0)
+    assert rows["final_return"].tolist() == [185.0, 75.5, 180.0]  # mean of the last two evaluations
+    assert rows["passed"].tolist() == [True, False, True]  # >= 3 x 50
+    assert rows["last_evals_on_plateau"].tolist() == [False, True, False]
+    assert rows["plateau_share"].tolist() == [0.0, 0.75, 0.25]
+    (group,) = learn_check.group_summary(rows, random_mean=50.0, n_boot=500)
+    finals = np.array([185.0, 75.5, 180.0])
+    assert group["finals"] == finals.tolist() and group["seeds"] == [0, 1, 2]
+    assert group["mean"]["return"] == pytest.approx(finals.mean())
+    assert group["iqm"]["return"] == pytest.approx(iqm(finals))
+    assert group["iqm"]["ci95"] == pytest.approx(list(stratified_bootstrap_ci({learn_check.TASK: finals}, "iqm",
+                                                                              n_boot=500)[1:]))
+    low, high = group["mean"]["ci95"]
+    assert finals.min() <= low <= finals.mean() <= high <= finals.max()
+    assert group["mean"]["ratio_to_random"] == pytest.approx(finals.mean() / 50.0)
+    assert group["seeds_passed"] == 2 and group["seeds_ending_on_plateau"] == 1
+    assert group["plateau_share"] == pytest.approx(4 / 12)
+
+
+def test_random_baseline_is_scored_once_and_cached(tmp_path, monkeypatch):
+    cache = tmp_path / "random.json"
+    cfg = learn_check.eval_config("smoke", "none", [])
+    entry = learn_check.random_baseline(cfg, 3, cache)
+    assert entry["episodes"] == 3 and len(entry["returns"]) == 3
+    assert entry["ci95"][0] <= entry["mean"] <= entry["ci95"][1]
+    assert entry["mean"] == pytest.approx(np.mean(entry["returns"]), abs=1e-3)
+    stored = json.loads(cache.read_text())
+    assert list(stored) == [learn_check.baseline_key(cfg)] and "length=100" in learn_check.baseline_key(cfg)
+
+    def never(*args, **kwargs):
+        raise AssertionError("the cached baseline should have been used")
+
+    monkeypatch.setattr(learn_check, "random_returns", never)
+    assert learn_check.random_baseline(cfg, 2, cache) == entry  # enough episodes cached: no env
+    monkeypatch.setattr(learn_check, "random_returns", lambda cfg, n: [10.0] * n)
+    assert learn_check.random_baseline(cfg, 5, cache)["episodes"] == 5  # more asked for: scored again
+    assert json.loads(cache.read_text())[learn_check.baseline_key(cfg)]["mean"] == 10.0
+
+
+@pytest.mark.slow
+def test_dry_run_compares_two_behaviors(tmp_path):
+    """Two runs at once at smoke size, scored against a cached random baseline, table and figures written."""
+    out, cache = tmp_path / "lc", tmp_path / "random.json"
+    command = [sys.executable, str(ROOT / "benchmarks" / "learn_check.py"), "--experiment", "smoke", "--steps",
+               "400", "--objectives", "dreamer", "--behaviors", "dreamer_v1", "dreamer_v3", "--background",
+               "none", "--parallel", "--jobs", "2", "--random-episodes", "2", "--random-cache", str(cache),
+               "--out", str(out)]
+    proc = subprocess.run(command, capture_output=True, text=True, env=cli_env(), cwd=ROOT, timeout=600)
+    assert proc.returncode in (0, 1), proc.stdout[-3000:] + proc.stderr[-3000:]  # 1: below the goal
+    summary = json.loads((out / "learn_check.json").read_text())
+    assert [g["behavior"] for g in summary["groups"]] == ["dreamer_v1", "dreamer_v3"]
+    assert summary["random"]["none"]["episodes"] == 2 and len(summary["runs"]) == 2
+    assert (out / "learn_check.png").stat().st_size and (out / "learn_check_finals.png").stat().st_size
+    assert "IQM" in proc.stdout and "plateau" in proc.stdout
+    # --no-train scores the same runs again without training.
+    again = subprocess.run(command + ["--no-train"], capture_output=True, text=True, env=cli_env(), cwd=ROOT,
+                           timeout=300)
+    assert again.returncode == proc.returncode, again.stderr[-3000:]
