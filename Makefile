@@ -27,7 +27,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	@if ! $(PY) -c "import torch" 2>/dev/null; then \
 	  if command -v nvidia-smi >/dev/null 2>&1; then $(PIP) install -q torch; \
 	  else $(PIP) install -q torch==$(TORCH_VERSION); fi; fi
-	$(PIP) install -q -e ".[dev,notebooks,cluster]"
+	$(PIP) install -q -e ".[dev,notebooks,cluster,wandb,analysis]"
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
 	touch $@
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from cli import read_metrics, train
+from cli import cli_env, read_metrics, train
 from test_notebooks import _has_image_output, _png, run_notebook
 
 from btrl.analysis import ablation_keys, load_runs, runs_table
@@ -24,8 +24,13 @@ TINY = ("experiment=smoke", "trainer.steps=200", "callbacks.evaluate.every=200")
 
 
 def multirun(sweep_dir: Path, launcher: str, *sweep: str) -> Path:
-    """`btrl-train -m <TINY> <sweep> hydra/launcher=<launcher>` into `sweep_dir`."""
-    train("-m", *TINY, *sweep, f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep_dir}", timeout=420)
+    """`btrl-train -m <TINY> <sweep> hydra/launcher=<launcher>` into `sweep_dir`, progress bars on; its stderr
+    is kept in `sweep_dir/stderr.txt`."""
+    env = cli_env()
+    env.pop("BTRL_NO_PROGRESS")
+    proc = train("-m", *TINY, *sweep, f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep_dir}", timeout=420,
+                 env=env)
+    (sweep_dir / "stderr.txt").write_text(proc.stderr)
     return sweep_dir
 
 
@@ -63,6 +68,16 @@ def test_joblib_multirun_leaves_one_complete_run_per_job(joblib_sweep):
     assert [p.name for p in jobs] == ["0", "1", "2", "3"]
     pairs = {(o["objective"], o["seed"]) for o in map(check_complete_run, jobs)}
     assert pairs == {("btrl", "0"), ("btrl", "1"), ("cvrl", "0"), ("cvrl", "1")}
+
+
+def test_joblib_jobs_label_their_progress_bars_and_log_their_progress(joblib_sweep):
+    """Jobs that run at once share one terminal: each bar names its job; each job's train.log has its progress."""
+    stderr = (joblib_sweep / "stderr.txt").read_text()
+    for num, (objective, seed) in enumerate([("btrl", 0), ("btrl", 1), ("cvrl", 0), ("cvrl", 1)]):
+        label = f"job {num}: {objective} cheetah_run s{seed}"
+        assert f"{label}: env steps" in stderr, (label, stderr[-2000:])
+        log = (joblib_sweep / str(num) / "train.log").read_text()
+        assert f"{label}: env step 0 of 200: starting" in log and "env step 200/200 (100%)" in log
 
 
 def test_load_runs_on_the_joblib_multirun(joblib_sweep):

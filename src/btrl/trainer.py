@@ -234,25 +234,19 @@ class Trainer:
 
         A stop signal abandons the evaluation at once: nothing is logged (a partial evaluation is no row).
         """
-        returns, frames = [], []
+        from btrl.evaluate import play_episode
+
+        returns, frames = [], None
         for i in range(episodes):
-            obs, _ = self.eval_env.reset(seed=None)
-            state = self.agent.initial_state(1, self.device)
-            total, done = 0.0, False
-            while not done:
-                if self.should_stop:
-                    log.info(f"env step {self.env_step}: evaluation abandoned by the stop signal")
-                    return {}
-                if record and i == 0:
-                    frames.append(obs)
-                obs_t = torch.as_tensor(obs, device=self.device)[None]
-                action, state = self.agent.act(obs_t, state, explore=False)
-                obs, reward, terminated, truncated, _ = self.eval_env.step(action[0].cpu().numpy())
-                total += float(reward)
-                done = terminated or truncated
-            returns.append(total)
+            played = play_episode(self.agent, self.eval_env, self.device, record=record and i == 0,
+                                  should_stop=lambda: self.should_stop)
+            if played is None:
+                log.info(f"env step {self.env_step}: evaluation abandoned by the stop signal")
+                return {}
+            returns.append(played[0])
+            frames = played[1] if i == 0 else frames
         self.last_eval_return = float(np.mean(returns))
-        self.last_eval_frames = np.stack(frames) if frames else None
+        self.last_eval_frames = frames
         result = {"eval/return": self.last_eval_return, "eval/return_std": float(np.std(returns)),
                   "eval/episodes": float(episodes)}
         self.loggers.log_scalars(result, self.env_step)

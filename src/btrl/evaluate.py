@@ -1,0 +1,110 @@
+"""`btrl-eval RUN`: play a trained run's actor (its mode) for N episodes, without training.
+
+Prints the return as mean ± std, writes `<run>/eval/step<N>_<split>_s<seed>.json` (every return, the
+checkpoint's env step, split and seed) and each episode as an .mp4 next to it (OpenCV's mp4v codec).
+`--split eval` (default) plays on the held-out eval videos, `--split train` on the training videos.
+The run comes back through `btrl.restore.restore_run` (config + checkpoint), the same as `btrl-probe`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from btrl.errors import ConfigError
+
+EVAL_SEED_OFFSET = 10_000  # the training's eval env is seeded with seed + 10000 (btrl.train.build)
+VIDEO_FPS = 20  # as LogVideo's default
+
+
+@torch.no_grad()
+def play_episode(agent: torch.nn.Module, env: Any, device: torch.device, record: bool = False,
+                 should_stop: Callable[[], bool] = lambda: False) -> tuple[float, np.ndarray | None] | None:
+    """One episode of the actor's mode: (return, frames (T, H, W, 3) if `record`); None if `should_stop()`."""
+    obs, _ = env.reset(seed=None)
+    state = agent.initial_state(1, device)
+    total, done, frames = 0.0, False, []
+    while not done:
+        if should_stop():
+            return None
+        if record:
+            frames.append(obs)
+        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
+        obs, reward, terminated, truncated, _ = env.step(action[0].cpu().numpy())
+        total += float(reward)
+        done = terminated or truncated
+    if record:
+        frames.append(obs)  # the last observation too: T = agent steps + 1
+    return total, (np.stack(frames) if record else None)
+
+
+def evaluate_run(run_dir: str | Path, episodes: int = 10, split: str = "eval", seed: int | None = None,
+                 video: bool = True, out: str | Path | None = None, device: str = "cpu") -> dict[str, Any]:
+    """Play `episodes` episodes of a run's checkpoint; write the JSON (and .mp4s); return the JSON's dict."""
+    from btrl.loggers import write_mp4
+    from btrl.restore import restore_run
+    from btrl.trainer import seed_everything
+
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be at least 1, got {episodes}")
+    restored = restore_run(run_dir, device=device)
+    seed = int(restored.cfg.seed) + EVAL_SEED_OFFSET if seed is None else seed
+    seed_everything(seed)  # the posterior samples of the filter draw from torch's RNG
+    out_dir = Path(out) if out is not None else restored.run_dir / "eval"
+    stem = f"step{restored.env_step}_{split}_s{seed}"
+    env = restored.make_env(split, seed)
+    returns, videos = [], []
+    try:
+        for i in range(episodes):
+            total, frames = play_episode(restored.agent, env, torch.device(device), record=video)
+            returns.append(total)
+            if video:
+                videos.append(str(write_mp4(out_dir / f"{stem}_ep{i}.mp4", frames, VIDEO_FPS)))
+    finally:
+        env.close()
+    result = {"run": str(restored.run_dir), "env_step": restored.env_step, "split": split, "seed": seed,
+              "episodes": episodes, "mean": float(np.mean(returns)), "std": float(np.std(returns)),
+              "returns": returns, "videos": videos}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{stem}.json"
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    result["json"] = str(path)
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script `btrl-eval`; returns the exit status."""
+    parser = argparse.ArgumentParser(prog="btrl-eval", description=__doc__.split("\n\n")[0].split(": ", 1)[1])
+    parser.add_argument("run", help="a run directory (with .hydra/ and checkpoints/)")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes to play (default 10)")
+    parser.add_argument("--split", choices=("eval", "train"), default="eval",
+                        help="background videos: the held-out eval ones (default) or the training ones")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="env and torch seed (default: the run's seed + 10000, as its training-time evaluations)")
+    parser.add_argument("--no-video", dest="video", action="store_false", help="do not write .mp4 files")
+    parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default: <run>/eval)")
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    args = parser.parse_args(argv)
+    try:
+        result = evaluate_run(args.run, episodes=args.episodes, split=args.split, seed=args.seed,
+                              video=args.video, out=args.out, device=args.device)
+    except ConfigError as error:
+        print(f"btrl-eval: error: {error}", file=sys.stderr)
+        return 2
+    print(f"btrl-eval: {result['run']} at env step {result['env_step']}, {result['episodes']} episode(s) on the "
+          f"{result['split']} videos (seed {result['seed']}): return {result['mean']:.1f} ± {result['std']:.1f}")
+    print(result["json"])
+    for path in result["videos"]:
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""`btrl-eval RUN`: a checkpoint played without training, through the real console script."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from cli import ROOT, cli_env, read_metrics, train
+
+pytestmark = pytest.mark.slow
+
+
+def btrl_eval(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, "-m", "btrl.evaluate", *args], cwd=ROOT, env=cli_env(),
+                          capture_output=True, text=True, timeout=300)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"btrl-eval failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def mp4_frames(path: Path) -> np.ndarray:
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame[..., ::-1])
+    capture.release()
+    return np.stack(frames)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    run_dir = tmp_path_factory.mktemp("eval") / "run"
+    train("experiment=smoke", "trainer.steps=200", "callbacks.evaluate.every=200", "callbacks.log_video.every=200",
+          f"hydra.run.dir={run_dir}")
+    return run_dir
+
+
+def test_eval_prints_mean_and_std_and_writes_json_and_mp4(run_dir):
+    proc = btrl_eval(str(run_dir), "--episodes", "2")
+    result = json.loads((run_dir / "eval" / "step200_eval_s10000.json").read_text())
+    assert result["env_step"] == 200 and result["split"] == "eval" and result["seed"] == 10000
+    assert len(result["returns"]) == 2 and all(0 <= r <= 50 for r in result["returns"])  # 50 agent steps
+    assert result["mean"] == pytest.approx(np.mean(result["returns"]))
+    assert f"return {result['mean']:.1f} ± {result['std']:.1f}" in proc.stdout
+    assert [Path(p).name for p in result["videos"]] == ["step200_eval_s10000_ep0.mp4", "step200_eval_s10000_ep1.mp4"]
+    frames = mp4_frames(Path(result["videos"][0]))
+    assert frames.shape == (51, 64, 64, 3)  # 50 agent steps (100 env steps / action repeat 2) + the first frame
+    assert frames.std() > 5  # a picture, not a blank
+    # The same seed plays the same episodes.
+    btrl_eval(str(run_dir), "--episodes", "2", "--out", str(run_dir / "again"), "--no-video")
+    again = json.loads((run_dir / "again" / "step200_eval_s10000.json").read_text())
+    assert again["returns"] == result["returns"] and again["videos"] == []
+
+
+def test_eval_on_the_train_videos_sees_other_backgrounds(run_dir):
+    btrl_eval(str(run_dir), "--episodes", "1", "--split", "train", "--seed", "3")
+    train_frames = mp4_frames(run_dir / "eval" / "step200_train_s3_ep0.mp4")
+    btrl_eval(str(run_dir), "--episodes", "1", "--seed", "3")
+    eval_frames = mp4_frames(run_dir / "eval" / "step200_eval_s3_ep0.mp4")
+    assert np.abs(train_frames[0].astype(int) - eval_frames[0].astype(int)).mean() > 10
+
+
+def test_training_writes_its_evaluation_video_as_mp4(run_dir):
+    assert [m["step"] for m in read_metrics(run_dir) if "eval/return" in m] == [200]
+    assert mp4_frames(run_dir / "videos" / "eval_200.mp4").shape == (51, 64, 64, 3)
+
+
+def test_eval_of_a_folder_without_a_checkpoint_is_one_line(tmp_path):
+    (tmp_path / ".hydra").mkdir()
+    (tmp_path / ".hydra" / "config.yaml").write_text("seed: 0\n")
+    proc = btrl_eval(str(tmp_path), check=False)
+    assert proc.returncode == 2 and proc.stderr.startswith("btrl-eval: error: ")
+    assert "no readable checkpoint" in proc.stderr and proc.stderr.count("\n") == 1
