@@ -11,6 +11,7 @@ import io
 import json
 import math
 import time
+import uuid
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -139,7 +140,7 @@ class WandbLogger:
 
         run_dir = Path(run_dir)
         id_file = run_dir / "wandb_id"
-        run_id = id_file.read_text().strip() if id_file.is_file() else wandb.util.generate_id()
+        run_id = id_file.read_text().strip() if id_file.is_file() else uuid.uuid4().hex[:8]
         id_file.write_text(run_id + "\n")
         self.wandb = wandb
         self.run = wandb.init(project=project, entity=entity, group=group, name=name or run_dir.name,
