@@ -16,3 +16,9 @@ progress:
 collapse_watch:
   _target_: btrl.callbacks.CollapseWatch
   max_rank: 1.1        # warn once when diagnostics/{feat,embed}/effective_rank falls to this (1 = constant)
+probe:
+  _target_: btrl.probe.Probe
+  every: 10000         # env steps; linear probes of the latent state (README: measuring representations)
+  episodes: 2          # test episodes on the eval videos (actor's mode)
+  train_episodes: 8    # the replay's newest episodes fit the probes
+  horizons: [1, 15]    # open-loop prior steps probed besides the posterior

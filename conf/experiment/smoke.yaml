@@ -30,5 +30,6 @@ callbacks:
   log_video:
     every: 400
     fps: 10
+  probe: null           # its own test turns it on
 replay:
   capacity_frames: 10000

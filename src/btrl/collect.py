@@ -41,6 +41,19 @@ def vector_env(env_fns: Sequence[Callable[[], gymnasium.Env]], asynchronous: boo
     return SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
 
 
+def _extras(info: dict, i: int) -> dict[str, object]:
+    """Env i's task state vector and background frame id from a vector env's info, where the env gives them.
+
+    They are kept with the episode (as `state`, `video`, `frame`) for the latent-state probes.
+    """
+    extras: dict[str, object] = {}
+    if info.get("_observation", np.zeros(i + 1, bool))[i]:
+        extras["state"] = np.asarray(info["observation"][i], np.float32)
+    if info.get("_video", np.zeros(i + 1, bool))[i]:
+        extras["video"], extras["frame"] = str(info["video"][i]), int(info["frame"][i])
+    return extras
+
+
 class Collector:
     """Steps a vector env with batched `agent.act` (or random actions) and assembles finished episodes."""
 
@@ -52,14 +65,16 @@ class Collector:
         self.action_dim = int(space.shape[0])
         self._low, self._high = space.low, space.high
         self.rng = np.random.default_rng(seed)  # random actions; saved in checkpoints
-        obs, _ = envs.reset(seed=seed)  # (N, H, W, 3)
+        obs, info = envs.reset(seed=seed)  # (N, H, W, 3)
         self._obs = obs
-        self._episodes = [self._new_episode(o) for o in obs]
+        self._episodes = [self._new_episode(o, _extras(info, i)) for i, o in enumerate(obs)]
         self._state = agent.initial_state(self.num_envs, self.device)
 
-    def _new_episode(self, obs: np.ndarray) -> dict[str, list]:
-        return {"obs": [obs], "action": [np.zeros(self.action_dim, np.float32)], "reward": [0.0],
-                "is_first": [True], "is_terminal": [False]}
+    def _new_episode(self, obs: np.ndarray, extras: dict[str, object]) -> dict[str, list]:
+        episode = {"obs": [obs], "action": [np.zeros(self.action_dim, np.float32)], "reward": [0.0],
+                   "is_first": [True], "is_terminal": [False]}
+        episode.update({k: [v] for k, v in extras.items()})
+        return episode
 
     def _reset_state(self, done: np.ndarray) -> None:
         """Zero the policy state of the envs that start a new episode (the agent's initial state is zeros)."""
@@ -89,9 +104,12 @@ class Collector:
             ep["reward"].append(float(reward[i]))
             ep["is_first"].append(False)
             ep["is_terminal"].append(bool(terminated[i]))
+            for key, value in _extras(info["final_info"] if done[i] else info, i).items():
+                ep[key].append(value)
             if done[i]:
                 finished.append(self._pack(ep))
-                self._episodes[i] = self._new_episode(obs[i])  # SAME_STEP: obs[i] is the new first obs
+                # SAME_STEP: obs[i] and info[...][i] are the new episode's first observation and its info.
+                self._episodes[i] = self._new_episode(obs[i], _extras(info, i))
         if done.any():
             self._reset_state(done)
         self._obs = obs
@@ -99,9 +117,15 @@ class Collector:
 
     @staticmethod
     def _pack(ep: dict[str, list]) -> dict[str, np.ndarray]:
-        return {"obs": np.stack(ep["obs"]).astype(np.uint8), "action": np.stack(ep["action"]).astype(np.float32),
-                "reward": np.asarray(ep["reward"], np.float32), "is_first": np.asarray(ep["is_first"], bool),
-                "is_terminal": np.asarray(ep["is_terminal"], bool)}
+        packed = {"obs": np.stack(ep["obs"]).astype(np.uint8), "action": np.stack(ep["action"]).astype(np.float32),
+                  "reward": np.asarray(ep["reward"], np.float32), "is_first": np.asarray(ep["is_first"], bool),
+                  "is_terminal": np.asarray(ep["is_terminal"], bool)}
+        if "state" in ep:
+            packed["state"] = np.stack(ep["state"]).astype(np.float32)
+        if "video" in ep:
+            packed["video"] = np.asarray(ep["video"], str)
+            packed["frame"] = np.asarray(ep["frame"], np.int32)
+        return packed
 
     def close(self) -> None:
         """Close the envs (and their worker processes)."""

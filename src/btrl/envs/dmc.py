@@ -42,6 +42,16 @@ def resolve_task(task: str) -> tuple[str, str]:
                       f"valid tasks: {', '.join(valid)}")
 
 
+def flatten_observation(observation: dict) -> np.ndarray:
+    """dm_control's observation dict as one float32 vector, its entries in the task's order."""
+    return np.concatenate([np.asarray(v, np.float32).ravel() for v in observation.values()])
+
+
+def observation_names(spec: dict) -> list[str]:
+    """Names of the entries of `flatten_observation`, from the task's observation spec: 'position[0]', ..."""
+    return [f"{key}[{i}]" for key, v in spec.items() for i in range(int(np.prod(v.shape, dtype=int)))]
+
+
 class _Renderer:
     """Renders one camera at (size, size) into a persistent scene, optionally with the background mask.
 
@@ -178,6 +188,7 @@ class DMCEnv(gymnasium.Env):
         self._high = np.broadcast_to(spec.maximum, spec.shape).astype(np.float64)
         self._rescale = not (np.all(self._low == -1) and np.all(self._high == 1))
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, spec.shape, np.float32)
+        self.state_names = observation_names(self._env.observation_spec())  # of info["observation"]
         self.observation_space = gymnasium.spaces.Box(0, 255, (size, size, 3), np.uint8)
         fps = 1.0 / (self._env.control_timestep() * self._action_repeat)  # agent steps per simulated second
         self.metadata = {**self.metadata, "render_fps": fps}
@@ -190,8 +201,11 @@ class DMCEnv(gymnasium.Env):
         """(H, W) bool, True on skybox and floor pixels of the last observation (segmentation only)."""
         return self._renderer.mask
 
-    def _info(self) -> dict:
-        return {"state": self.physics.get_state().copy(), "video": "none", "frame": -1}
+    def _info(self, time_step) -> dict:
+        # "observation": the task's state vector as state-based agents see it (e.g. cartpole: cart position,
+        # cos/sin of the pole angle, velocities), the target of the latent-state probes.
+        return {"state": self.physics.get_state().copy(), "observation": flatten_observation(time_step.observation),
+                "video": "none", "frame": -1}
 
     def _observe(self) -> np.ndarray:
         self._last_obs = self._renderer.render()
@@ -203,10 +217,10 @@ class DMCEnv(gymnasium.Env):
         if seed is not None:
             # dm_control offers no setter; the task draws all its randomness from this RandomState.
             self._env.task._random = np.random.RandomState(seed)
-        self._env.reset()
+        time_step = self._env.reset()
         self.env_steps = 0
         self._done = False
-        return self._observe(), self._info()
+        return self._observe(), self._info(time_step)
 
     def step(self, action):
         """One agent step = `action_repeat` env steps with the same action; rewards are summed."""
@@ -227,7 +241,7 @@ class DMCEnv(gymnasium.Env):
         terminated = bool(time_step.last() and time_step.discount == 0)
         truncated = not terminated and (time_step.last() or self.env_steps >= self._episode_length)
         self._done = terminated or truncated
-        return self._observe(), reward, terminated, truncated, self._info()
+        return self._observe(), reward, terminated, truncated, self._info(time_step)
 
     def render(self) -> np.ndarray | None:
         """The last observation."""

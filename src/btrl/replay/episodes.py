@@ -8,6 +8,12 @@ An episode is a dict of arrays over L = agent steps + 1 time steps (index 0 is t
     is_first     bool    (L,)     True only at t = 0
     is_terminal  bool    (L,)     True only where the task ended (never before the last step)
 
+and, where the env gives them (optional: older episode files without them load as before),
+
+    state        float32 (L, S)   the task's state vector (dm_control's observation), for the probes
+    video        str     (L,)     id of the background video shown ("none" on a clean render)
+    frame        int32   (L,)     index of its frame shown (-1 on a clean render)
+
 Files are named `<UTC timestamp>-<index:06d>-<L>.npz`, so their names sort by age and a folder can be
 scanned (lengths included) without opening the files. The files are the source of truth: the RAM cache
 only keeps the newest `capacity_frames` frames, and a resumed run calls `load()` to refill it.
@@ -26,6 +32,7 @@ import numpy as np
 from btrl.utils.io import atomic_open, is_temporary
 
 KEYS = ("obs", "action", "reward", "is_first", "is_terminal")
+OPTIONAL_KEYS = ("state", "video", "frame")  # never needed for training; sample() leaves them out by default
 _NAME = re.compile(r"^(?P<stamp>\d{8}T\d{6})-(?P<index>\d+)-(?P<length>\d+)\.npz$")
 
 
@@ -37,10 +44,11 @@ def validate_episode(episode: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     if not isinstance(episode, dict):
         raise TypeError(f"episode must be a dict of arrays, got {type(episode).__name__}")
     missing = [k for k in KEYS if k not in episode]
-    extra = sorted(set(episode) - set(KEYS))
+    extra = sorted(set(episode) - set(KEYS) - set(OPTIONAL_KEYS))
     if missing or extra:
-        raise ValueError(f"episode keys must be {list(KEYS)}; missing {missing}, unexpected {extra}")
-    ep = {k: np.asarray(episode[k]) for k in KEYS}
+        raise ValueError(f"episode keys must be {list(KEYS)} (optionally {list(OPTIONAL_KEYS)}); "
+                         f"missing {missing}, unexpected {extra}")
+    ep = {k: np.asarray(episode[k]) for k in (*KEYS, *OPTIONAL_KEYS) if k in episode}
     obs = ep["obs"]
     if obs.dtype != np.uint8:
         raise ValueError(f"obs must be uint8, got {obs.dtype}")
@@ -63,7 +71,29 @@ def validate_episode(episode: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         raise ValueError("is_first must be True at t=0 and False everywhere else")
     if ep["is_terminal"][:-1].any():
         raise ValueError("is_terminal may only be True at the last step of an episode")
+    _validate_optional(ep, length)
     return ep
+
+
+def _validate_optional(ep: dict[str, np.ndarray], length: int) -> None:
+    """Shapes and dtypes of the optional keys (in place: state to float32, frame to int32)."""
+    if "state" in ep:
+        if ep["state"].ndim != 2 or ep["state"].shape[0] != length:
+            raise ValueError(f"state must have shape ({length}, S), got {ep['state'].shape}")
+        if not np.issubdtype(ep["state"].dtype, np.floating):
+            raise ValueError(f"state must be a float array, got {ep['state'].dtype}")
+        ep["state"] = ep["state"].astype(np.float32, copy=False)
+    if ("video" in ep) != ("frame" in ep):
+        raise ValueError("video and frame go together: an episode has both or neither")
+    if "video" in ep:
+        for key in ("video", "frame"):
+            if ep[key].shape != (length,):
+                raise ValueError(f"{key} must have shape ({length},), got {ep[key].shape}")
+        if ep["video"].dtype.kind != "U":
+            raise ValueError(f"video must be a str array, got {ep['video'].dtype}")
+        if not np.issubdtype(ep["frame"].dtype, np.integer):
+            raise ValueError(f"frame must be an int array, got {ep['frame'].dtype}")
+        ep["frame"] = ep["frame"].astype(np.int32, copy=False)
 
 
 def save_episode(path: str | Path, episode: dict[str, np.ndarray]) -> Path:
@@ -188,8 +218,15 @@ class EpisodeReplay:
             self._append(ep)
         return len(newest_first)
 
-    def sample(self, batch_size: int, length: int) -> dict[str, np.ndarray]:
-        """Return `batch_size` windows of `length` consecutive steps, each from one episode: arrays (B, T, ...)."""
+    def episodes(self) -> list[dict[str, np.ndarray]]:
+        """The cached episodes, oldest first (the arrays themselves: do not modify them)."""
+        return list(self._episodes)
+
+    def sample(self, batch_size: int, length: int, keys: tuple[str, ...] = KEYS) -> dict[str, np.ndarray]:
+        """Return `batch_size` windows of `length` consecutive steps, each from one episode: arrays (B, T, ...).
+
+        `keys`: which arrays; the optional ones (e.g. `state`) must be in every cached episode.
+        """
         if batch_size < 1 or length < 1:
             raise ValueError(f"batch_size and length must be positive, got {batch_size}, {length}")
         if not self._episodes:
@@ -201,8 +238,11 @@ class EpisodeReplay:
                              f"{lengths.max()} steps")
         chosen = eligible[self._rng.integers(len(eligible), size=batch_size)]
         starts = self._rng.integers(0, lengths[chosen] - length + 1)  # per-window upper bound
-        first = self._episodes[0]
-        batch = {k: np.empty((batch_size, length) + v.shape[1:], v.dtype) for k, v in first.items()}
+        first = self._episodes[chosen[0]]
+        absent = sorted({k for e in chosen for k in keys if k not in self._episodes[e]})
+        if absent:
+            raise ValueError(f"cannot sample {absent}: some cached episodes do not have them")
+        batch = {k: np.empty((batch_size, length) + first[k].shape[1:], first[k].dtype) for k in keys}
         for b, (e, s) in enumerate(zip(chosen, starts)):
             ep = self._episodes[e]
             for k, out in batch.items():

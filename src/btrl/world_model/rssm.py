@@ -173,9 +173,12 @@ class RSSM(nn.Module):
             prev_action = prev_action * keep
         return self._obs_step(prev, self._project_action(prev_action), self._project_embed(embed), keep)
 
-    def observe(self, embed: Tensor, action: Tensor, is_first: Tensor,
-                state: RSSMState | None = None) -> tuple[RSSMState, RSSMState]:
-        """Filter a sequence: embed (B, T, E), action (B, T, A), is_first (B, T) -> (post, prior), (B, T, ...)."""
+    def observe(self, embed: Tensor, action: Tensor, is_first: Tensor, state: RSSMState | None = None,
+                sample: bool = True) -> tuple[RSSMState, RSSMState]:
+        """Filter a sequence: embed (B, T, E), action (B, T, A), is_first (B, T) -> (post, prior), (B, T, ...).
+
+        sample=False: every stochastic state is its mean (a deterministic filter, what the probes read).
+        """
         B, T = embed.shape[:2]
         assert embed.shape == (B, T, self.embed_dim), embed.shape
         assert action.shape == (B, T, self.action_dim), action.shape
@@ -191,8 +194,9 @@ class RSSM(nn.Module):
             # Noise is drawn here, outside the (possibly compiled) step, in the order the eager step draws it:
             # compiled and eager filtering then sample the same states.
             # float32 noise, also under bf16 autocast: a bf16 run then samples what the float32 run samples.
-            prior_noise = torch.randn_like(stoch, dtype=torch.float32)
-            post_noise = torch.randn_like(stoch, dtype=torch.float32)
+            draw = torch.randn_like if sample else torch.zeros_like
+            prior_noise = draw(stoch, dtype=torch.float32)
+            post_noise = draw(stoch, dtype=torch.float32)
             out = self._filter(stoch, deter, action_proj[:, t], embed_proj[:, t], keep[:, t], prior_noise,
                                post_noise)
             steps.append(out)

@@ -1,0 +1,326 @@
+"""`make bench-repr`: the representation benchmark. Does the latent state hold the task's state, on clean
+and on natural backgrounds, and how much of the background video does it keep?
+
+For each task x background, one offline dataset is collected once and cached (runs/repr_data/): episodes
+of 1000 env steps (action repeat 2) under the exploration policy `held` — a uniform random action held
+for 1..20 agent steps, which moves the system through its state space (cartpole's pole goes over the
+top; a fresh random action per step mostly jitters in place). `--wm-episodes` episodes (training videos)
+train the world model; `--probe-episodes` more on the training videos fit the probes and as many on the
+eval videos test them. For each variant x seed a world model of experiment=cpu's size (model=small) is
+trained on the dataset for `--updates` updates (16 x 32 batches, bf16 autocast, Adam 6e-4, clip 100: the
+Trainer's settings) and probed with btrl.analysis.probes (posterior, prior k = 1 and 15 open-loop, reward,
+background leakage). Runs go one per process (`--jobs`, one torch thread each).
+
+Writes benchmarks/repr_results.json (one row per variant x task x background x seed x probe target) and
+figures/representation.png.
+
+  python benchmarks/bench_repr.py                      # the default grid (README table)
+  python benchmarks/bench_repr.py --quick              # tiny grid, seconds (used by the tests)
+  python benchmarks/bench_repr.py --variants dreamer "btrl_prior:objective=btrl,objective.target=prior"
+  python benchmarks/bench_repr.py --append ...         # add rows to the existing results file
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "repr_results.json"
+FIGURE = ROOT / "figures" / "representation.png"
+CONF = ROOT / "conf"
+DEFAULT_VARIANTS = ("dreamer", "cvrl", "btrl")
+
+
+def parse_variant(spec: str) -> tuple[str, list[str]]:
+    """'label:override,override' or a bare objective name -> (label, Hydra overrides)."""
+    if ":" not in spec:
+        return spec, [f"objective={spec}"]
+    label, overrides = spec.split(":", 1)
+    overrides = [o for o in overrides.split(",") if o]
+    if not any(o.startswith("objective=") for o in overrides):
+        overrides.insert(0, f"objective={label}")
+    return label, overrides
+
+
+def compose(overrides: list[str]):
+    """The training config for `overrides` on top of experiment=cpu (the real Hydra composition)."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        return hydra_compose("config", overrides=["experiment=cpu", *overrides])
+
+
+# --------------------------------------------------------------------------------------------- datasets
+def dataset_dir(cache: Path, task: str, background: str, args: argparse.Namespace) -> Path:
+    return cache / f"{task}_{background}_ep{args.episode_length}_{args.wm_episodes}x{args.probe_episodes}"
+
+
+def build_dataset(job: tuple) -> str:
+    """Collect (once) the world-model, probe-train and probe-test episodes of one task x background."""
+    from btrl.envs import make_env
+    from btrl.probe import collect_episodes
+    from btrl.replay import EpisodeReplay
+
+    task, background, directory, args = job
+    directory = Path(directory)
+    if (directory / "done").exists():
+        return str(directory)
+    start = time.perf_counter()
+    kwargs = dict(task=task, background=background, episode_length=args.episode_length, size=64,
+                  action_repeat=2, mask="segmentation" if background != "none" else "none")
+    sets = {"wm": ("train", args.wm_episodes, 0), "probe_train": ("train", args.probe_episodes, 50_000),
+            "probe_test": ("eval", args.probe_episodes, 60_000)}
+    for name, (split, n, seed) in sets.items():
+        env = make_env(split=split, seed=seed, **kwargs)
+        try:
+            replay = EpisodeReplay(directory / name, capacity_frames=10**9)
+            if replay.total_episodes:  # a half-written set from an interrupted run: start it over
+                for path in (directory / name).glob("*.npz"):
+                    path.unlink()
+                replay = EpisodeReplay(directory / name, capacity_frames=10**9)
+            for episode in collect_episodes(env, n, "held", seed=seed):
+                replay.add_episode(episode)
+        finally:
+            env.close()
+    (directory / "done").write_text(f"{time.perf_counter() - start:.1f} s\n")
+    return str(directory)
+
+
+def load_set(directory: Path, name: str) -> list[dict]:
+    from btrl.replay import EpisodeReplay
+
+    replay = EpisodeReplay(directory / name, capacity_frames=10**9)
+    replay.load()
+    return replay.episodes()
+
+
+# ------------------------------------------------------------------------------------------- one run
+def train_world_model(world_model, replay, updates: int, batch: int, length: int, lr: float, eps: float,
+                      clip: float, precision: str, seed: int) -> list[float]:
+    """Offline world-model training on `replay` as the Trainer does it; returns the model loss per update."""
+    import torch
+
+    torch.manual_seed(seed)
+    params = list(world_model.parameters())
+    optimizer = torch.optim.Adam(params, lr=lr, eps=eps)
+    losses = []
+    for _ in range(updates):
+        data = {k: torch.as_tensor(v) for k, v in replay.sample(batch, length).items()}
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            loss, _, _ = world_model.loss(data)
+        optimizer.zero_grad(set_to_none=True)
+        loss.float().backward()
+        torch.nn.utils.clip_grad_norm_(params, clip)
+        if torch.isfinite(loss):
+            optimizer.step()
+        losses.append(float(loss.detach()))
+    return losses
+
+
+def run_one(job: tuple) -> list[dict]:
+    """Train one variant on one dataset with one seed, probe it; rows of repr_results.json."""
+    import torch
+    from hydra.utils import instantiate
+
+    from btrl.analysis.probes import probe_world_model
+    from btrl.envs.backgrounds import get_source
+    from btrl.replay import EpisodeReplay
+
+    label, overrides, task, background, seed, directory, args = job
+    torch.set_num_threads(1)
+    directory = Path(directory)
+    cfg = compose([*overrides, f"task={task}", f"seed={seed}"] + list(args.model_overrides))
+    batch, length = cfg.trainer.batch_size, cfg.trainer.batch_length
+    if args.quick:
+        cfg.model.update(cnn_depth=4, deter=16, stoch=8, hidden=16, reward_units=16)
+        batch, length = 4, 8
+    replay = EpisodeReplay(directory / "wm", capacity_frames=10**9, seed=seed)
+    replay.load()
+    action_dim = int(replay.episodes()[0]["action"].shape[1])
+    torch.manual_seed(seed)
+    world_model = instantiate(cfg.model)(obs_shape=(3, 64, 64), action_dim=action_dim,
+                                         objective=instantiate(cfg.objective))
+    start = time.perf_counter()
+    losses = train_world_model(world_model, replay, args.updates, batch, length, cfg.agent.model_lr,
+                               cfg.agent.adam_eps, cfg.agent.grad_clip, cfg.trainer.precision, seed)
+    train_seconds = time.perf_counter() - start
+    backgrounds = None if background == "none" else (get_source(background), "train", "eval", 64, 512)
+    start = time.perf_counter()
+    results = probe_world_model(world_model, load_set(directory, "probe_train"), load_set(directory, "probe_test"),
+                                (1, 15), backgrounds)
+    probe_seconds = time.perf_counter() - start
+    rows = []
+    for target, r in results.items():
+        rows.append({"variant": label, "overrides": overrides, "task": task, "background": background,
+                     "seed": seed, "target": target, "feature": r["feature"], "r2_mean": r["r2_mean"],
+                     "r2": r["r2"], "skipped": r["skipped"], "alpha": r["alpha"],
+                     "target_std": r["target_std"], "n_train": r["n_train"], "n_test": r["n_test"],
+                     "updates": args.updates, "final_loss": float(np.mean(losses[-20:])),
+                     "train_seconds": train_seconds, "probe_seconds": probe_seconds})
+    print(f"  {label:<14} {task:<17} {background:<8} seed {seed}: "
+          + "  ".join(f"{r['target']} {r['r2_mean']:.2f}" for r in rows if r["r2_mean"] is not None)
+          + f"  ({train_seconds:.0f} s train)", flush=True)
+    return rows
+
+
+# ----------------------------------------------------------------------------------------- reporting
+def summarize(rows: list[dict]) -> list[dict]:
+    """Mean, min and max of r2_mean over seeds, per variant x task x background x target."""
+    groups: dict[tuple, list[float]] = {}
+    for r in rows:
+        if r["r2_mean"] is not None:
+            groups.setdefault((r["variant"], r["task"], r["background"], r["target"]), []).append(r["r2_mean"])
+    return [{"variant": v, "task": t, "background": b, "target": g, "mean": float(np.mean(x)),
+             "min": float(np.min(x)), "max": float(np.max(x)), "seeds": len(x)}
+            for (v, t, b, g), x in sorted(groups.items())]
+
+
+def table(rows: list[dict]) -> str:
+    """Markdown table: per variant x task, state R² (posterior, prior k=15) clean / natural, and leakage."""
+    summary = {(s["variant"], s["task"], s["background"], s["target"]): s for s in summarize(rows)}
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    natural = [b for b in dict.fromkeys(r["background"] for r in rows) if b != "none"]
+
+    def cell(v, t, b, g):
+        s = summary.get((v, t, b, g))
+        return "–" if s is None else f"{s['mean']:.2f} ({s['min']:.2f}–{s['max']:.2f})"
+
+    lines = ["| variant | task | state R² clean | state R² natural | state@15 R² clean | state@15 R² natural "
+             "| reward R² clean | reward R² natural | leakage R² (background) |", "|" + "---|" * 9]
+    for t in tasks:
+        for v in variants:
+            nat = natural[0] if natural else "builtin"
+            lines.append(f"| {v} | {t} | {cell(v, t, 'none', 'state')} | {cell(v, t, nat, 'state')} | "
+                         f"{cell(v, t, 'none', 'state@15')} | {cell(v, t, nat, 'state@15')} | "
+                         f"{cell(v, t, 'none', 'reward')} | {cell(v, t, nat, 'reward')} | "
+                         f"{cell(v, t, nat, 'background')} |")
+    return "\n".join(lines)
+
+
+def coverage(rows: list[dict]) -> str:
+    """Per task x background: the test targets' per-dim std (mean over dims), so a reader sees the spread."""
+    seen = {}
+    for r in rows:
+        if r["target"] in ("state", "reward"):
+            seen[(r["task"], r["background"], r["target"])] = (np.mean(r["target_std"]), np.min(r["target_std"]),
+                                                               r["n_train"], r["n_test"])
+    lines = ["| task | background | target | test std (mean over dims) | smallest dim std | train / test frames |",
+             "|---|---|---|---|---|---|"]
+    for (t, b, g), (mean, low, n_train, n_test) in sorted(seen.items()):
+        lines.append(f"| {t} | {b} | {g} | {mean:.3f} | {low:.3f} | {n_train} / {n_test} |")
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    """State R² (posterior, prior k=15) clean vs natural per variant, and background leakage beside it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summary = {(s["variant"], s["task"], s["background"], s["target"]): s for s in summarize(rows)}
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    backgrounds = list(dict.fromkeys(r["background"] for r in rows))
+    panels = [("state", "state R² (posterior)"), ("state@15", "state R² (prior, 15 steps open-loop)"),
+              ("background", "background leakage R²")]
+    fig, axes = plt.subplots(len(tasks), 3, figsize=(13, 3.2 * len(tasks)), squeeze=False)
+    x = np.arange(len(variants))
+    for i, task in enumerate(tasks):
+        for j, (target, title) in enumerate(panels):
+            ax = axes[i, j]
+            shown = [b for b in backgrounds if target != "background" or b != "none"]
+            width = 0.8 / max(1, len(shown))
+            for k, b in enumerate(shown):
+                stats = [summary.get((v, task, b, target)) for v in variants]
+                mean = [s["mean"] if s else np.nan for s in stats]
+                err = np.array([[s["mean"] - s["min"], s["max"] - s["mean"]] if s else [0, 0] for s in stats]).T
+                label = "clean" if b == "none" else f"natural ({b})"
+                ax.bar(x + (k - (len(shown) - 1) / 2) * width, mean, width, yerr=err, capsize=3, label=label,
+                       color="tab:blue" if b == "none" else "tab:orange")
+            ax.set_xticks(x, variants, rotation=20)
+            ax.axhline(0, color="k", lw=0.5)
+            ax.set_ylim(min(-0.2, np.nanmin([s["min"] for s in summary.values()] + [0])) if target == "background"
+                        else -0.2, 1.0)
+            ax.set_title(f"{task}: {title}", fontsize=9)
+            if i == 0 and j < 2:
+                ax.legend(fontsize=7)
+    fig.suptitle("Linear probes of the frozen latent state (bars: mean over seeds, whiskers: min-max)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS),
+                        help="objective names or 'label:override,...' (Hydra overrides on experiment=cpu)")
+    parser.add_argument("--tasks", nargs="+", default=["cartpole_swingup", "cheetah_run"])
+    parser.add_argument("--backgrounds", nargs="+", default=["none", "builtin"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--updates", type=int, default=500)
+    parser.add_argument("--wm-episodes", type=int, default=20)
+    parser.add_argument("--probe-episodes", type=int, default=6)
+    parser.add_argument("--episode-length", type=int, default=1000, help="env steps per episode")
+    parser.add_argument("--model-overrides", nargs="*", default=[], help="extra overrides for every variant")
+    parser.add_argument("--jobs", type=int, default=2, help="processes, one torch thread each")
+    parser.add_argument("--cache", type=Path, default=ROOT / "runs" / "repr_data")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--figure", type=Path, default=FIGURE)
+    parser.add_argument("--append", action="store_true", help="keep the rows of --out not recomputed now")
+    parser.add_argument("--quick", action="store_true", help="tiny model and dataset, a few updates (tests)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.updates, args.wm_episodes, args.probe_episodes, args.episode_length = 3, 2, 4, 60
+        args.seeds = args.seeds[:1]
+    start = time.perf_counter()
+    datasets = {(t, b): dataset_dir(args.cache, t, b, args) for t in args.tasks for b in args.backgrounds}
+    variants = [parse_variant(v) for v in args.variants]
+    for _, overrides in variants:
+        compose(overrides)  # a bad override fails here, before anything runs
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(max(1, args.jobs), maxtasksperchild=1) as pool:
+        print(f"datasets ({len(datasets)}) in {args.cache}", flush=True)
+        pool.map(build_dataset, [(t, b, str(d), args) for (t, b), d in datasets.items()])
+        data_seconds = time.perf_counter() - start
+        jobs = [(label, overrides, t, b, s, str(datasets[t, b]), args) for t in args.tasks for b in args.backgrounds
+                for s in args.seeds for label, overrides in variants]
+        print(f"{len(jobs)} runs of {args.updates} updates", flush=True)
+        rows = [r for job_rows in pool.imap_unordered(run_one, jobs) for r in job_rows]
+    keys = {(r["variant"], r["task"], r["background"], r["seed"]) for r in rows}
+    previous = []
+    if args.append and args.out.exists():
+        previous = [r for r in json.loads(args.out.read_text())["rows"]
+                    if (r["variant"], r["task"], r["background"], r["seed"]) not in keys]
+    all_rows = previous + rows
+    seconds = time.perf_counter() - start
+    report = {"meta": {"seconds": seconds, "dataset_seconds": data_seconds, "jobs": args.jobs,
+                       "updates": args.updates, "wm_episodes": args.wm_episodes,
+                       "probe_episodes": args.probe_episodes, "episode_length": args.episode_length,
+                       "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M")},
+              "summary": summarize(all_rows), "rows": all_rows}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    plot(all_rows, args.figure)
+    print(table(all_rows))
+    print()
+    print(coverage(all_rows))
+    print(f"\n{len(rows)} rows in {seconds / 60:.1f} min -> {args.out}, {args.figure}")
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT / "src"))
+    main()

@@ -1,0 +1,122 @@
+"""State in the replay, `btrl-probe` on a real run directory, the Probe callback, and `bench_repr.py --quick`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cli import ROOT, cli_env, read_metrics, train
+
+pytestmark = pytest.mark.slow
+
+TARGETS = {"state", "reward", "state@1", "state@15", "background"}
+
+
+def test_env_reports_the_task_state_and_the_background_frame():
+    from btrl.envs import make_env
+
+    env = make_env("cartpole_swingup", background="builtin", episode_length=20, seed=3)
+    try:
+        _, info = env.reset(seed=3)
+        physics = env.unwrapped.physics
+        # cartpole's observation: cart position, cos/sin of the pole angle, then the two velocities.
+        assert env.unwrapped.state_names == ["position[0]", "position[1]", "position[2]", "velocity[0]",
+                                             "velocity[1]"]
+        assert info["observation"].dtype == np.float32 and info["observation"].shape == (5,)
+        np.testing.assert_allclose(info["observation"][0], physics.named.data.qpos["slider"][0], atol=1e-6)
+        np.testing.assert_allclose(info["observation"][1], np.cos(physics.named.data.qpos["hinge_1"][0]), atol=1e-6)
+        first_frame = info["frame"]
+        assert info["video"] in env.videos
+        _, _, _, _, info = env.step(np.ones(1))
+        assert info["frame"] == (first_frame + 1) % len(env.frames)
+    finally:
+        env.close()
+    clean = make_env("cheetah_run", background="none", episode_length=20)
+    try:
+        _, info = clean.reset()
+        assert info["observation"].shape == (17,) and (info["video"], info["frame"]) == ("none", -1)
+    finally:
+        clean.close()
+
+
+def test_collector_episodes_carry_state_video_and_frame(tmp_path):
+    from btrl.agent import Agent
+    from btrl.behavior import ActorCritic
+    from btrl.collect import Collector, env_factories, vector_env
+    from btrl.objectives import InfoNCEObjective
+    from btrl.replay import EpisodeReplay
+    from btrl.world_model.world_model import WorldModel
+
+    wm = WorldModel((3, 64, 64), 1, lambda **kw: InfoNCEObjective(**kw), cnn_depth=4, deter=16, stoch=8,
+                    hidden=16, reward_units=16, reward_layers=1)
+    agent = Agent(wm, ActorCritic(wm.feat_dim, 1, horizon=2, actor_units=8, actor_layers=1, critic_units=8,
+                                  critic_layers=1))
+    envs = vector_env(env_factories(1, seed=0, task="cartpole_swingup", background="builtin", episode_length=20))
+    collector = Collector(envs, agent, seed=0)
+    episodes = []
+    try:
+        while len(episodes) < 2:  # the second episode is collected by the (untrained) agent
+            episodes += collector.step(random_action=not episodes)
+    finally:
+        collector.close()
+    replay = EpisodeReplay(tmp_path, capacity_frames=1000)
+    for ep in episodes:
+        assert ep["state"].shape == (11, 5) and ep["frame"].shape == (11,) and ep["video"].dtype.kind == "U"
+        assert len(set(ep["video"])) == 1  # one video per episode, advancing one frame per step
+        assert (np.diff(ep["frame"]) == 1).sum() >= 9
+        replay.add_episode(ep)
+    replay.load()
+    np.testing.assert_array_equal(replay.episodes()[0]["state"], episodes[0]["state"])
+    assert set(replay.sample(2, 4)) == {"obs", "action", "reward", "is_first", "is_terminal"}
+    assert replay.sample(2, 4, keys=("state",))["state"].shape == (2, 4, 5)
+
+
+def test_btrl_probe_on_a_smoke_run_writes_every_target(tmp_path):
+    run_dir = tmp_path / "run"
+    train("experiment=smoke", "objective=cvrl", f"hydra.run.dir={run_dir}")
+    proc = subprocess.run([sys.executable, "-m", "btrl.probe", str(run_dir), "--episodes", "4"], cwd=ROOT,
+                          env=cli_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads((run_dir / "probe.json").read_text())
+    assert report["env_step"] == 400 and report["task"] == "cheetah_run"
+    assert set(report["results"]) == {"actor", "random"}
+    for results in report["results"].values():
+        assert set(results) == TARGETS
+        assert len(results["state"]["r2"]) == 17 and len(results["background"]["r2"]) == 64
+        assert results["state@15"]["n_test"] == results["state"]["n_test"] - 4 * 15
+        # leakage: first halves of the training episodes fit, second halves score
+        assert results["background"]["n_test"] == 4 * (51 - 51 // 2)
+        assert all(np.isfinite(r["r2_mean"]) for r in results.values())
+    assert "state@15" in proc.stdout and "background" in proc.stdout
+    bad = subprocess.run([sys.executable, "-m", "btrl.probe", str(tmp_path / "missing")], cwd=ROOT, env=cli_env(),
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "btrl-probe: error:" in bad.stderr
+
+
+def test_probe_callback_logs_r2_next_to_the_returns(tmp_path):
+    run_dir = tmp_path / "run"
+    train("experiment=smoke", "objective=btrl", f"hydra.run.dir={run_dir}",
+          "callbacks.probe={_target_:btrl.probe.Probe,every:200,episodes:1,train_episodes:4}")
+    probes = [m for m in read_metrics(run_dir) if any(k.startswith("probe/") for k in m)]
+    assert [m["step"] for m in probes] == [400]  # at 200 the replay holds 2 episodes: fewer than train_episodes
+    assert {f"probe/{t}/r2" for t in TARGETS} <= set(probes[-1])
+
+
+def test_bench_repr_quick_runs_end_to_end(tmp_path):
+    out, figure = tmp_path / "repr.json", tmp_path / "repr.png"
+    proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
+                           "--variants", "dreamer", "cvrl", "--cache", str(tmp_path / "data"), "--out", str(out),
+                           "--figure", str(figure), "--jobs", "1"],
+                          cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(out.read_text())
+    keys = {(r["variant"], r["background"], r["target"]) for r in report["rows"]}
+    for variant in ("dreamer", "cvrl"):
+        assert {(variant, "none", t) for t in TARGETS - {"background"}} <= keys
+        assert (variant, "builtin", "background") in keys and (variant, "none", "background") not in keys
+    assert figure.stat().st_size > 10_000
+    assert "| dreamer | cartpole_swingup |" in proc.stdout

@@ -1,0 +1,111 @@
+"""The linear probe on synthetic data, and the latent features it reads from a world model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from btrl.analysis.probes import episode_folds, latent_features, linear_probe
+
+
+def _episodes(rng: np.random.Generator, n: int, length: int, dims: int) -> tuple[np.ndarray, np.ndarray]:
+    """Targets (N, dims) as per-episode random walks, and the episode id of every row."""
+    y = np.concatenate([np.cumsum(rng.normal(size=(length, dims)), 0) for _ in range(n)])
+    return y, np.repeat(np.arange(n), length)
+
+
+def test_features_that_contain_the_targets_give_r2_near_one():
+    rng = np.random.default_rng(0)
+    y_train, groups = _episodes(rng, 8, 100, 3)
+    y_test, _ = _episodes(rng, 4, 100, 3)
+    mix = rng.normal(size=(3, 3))
+
+    def features(y):  # the targets linearly mixed, a little noise, and 40 pure-noise dims
+        return np.hstack([y @ mix + 0.05 * rng.normal(size=y.shape), rng.normal(size=(len(y), 40))])
+
+    result = linear_probe(features(y_train), y_train, features(y_test), y_test, train_groups=groups)
+    assert result["r2_mean"] > 0.95
+    assert all(v > 0.95 for v in result["r2"])
+    assert result["skipped"] == [] and result["n_train"] == 800 and result["n_test"] == 400
+
+
+def test_independent_noise_features_give_r2_near_zero_on_held_out_episodes():
+    rng = np.random.default_rng(1)
+    y_train = rng.normal(size=(1000, 2))
+    y_test = rng.normal(size=(500, 2))
+    result = linear_probe(rng.normal(size=(1000, 30)), y_train, rng.normal(size=(500, 30)), y_test,
+                          train_groups=np.repeat(np.arange(10), 100))
+    assert result["r2_mean"] <= 0.05
+    assert max(result["r2"]) <= 0.05
+
+
+def test_r2_is_negative_when_worse_than_the_test_mean_and_constant_targets_are_skipped():
+    rng = np.random.default_rng(2)
+    x_train = rng.normal(size=(400, 1))
+    x_test = rng.normal(size=(200, 1))
+    # Trained on y = x, tested where y = -x: anti-correlated predictions.
+    y_train = np.hstack([x_train, np.ones((400, 1))])
+    y_test = np.hstack([-x_test, np.full((200, 1), 3.0)])
+    result = linear_probe(x_train, y_train, x_test, y_test, train_groups=np.repeat(np.arange(4), 100))
+    assert result["r2"][0] < -1.0
+    assert result["skipped"] == [1] and result["r2"][1] is None
+    assert result["r2_mean"] == pytest.approx(result["r2"][0])
+
+
+def test_cross_validation_folds_never_split_an_episode():
+    groups = np.repeat(np.arange(7), 30)
+    folds = episode_folds(groups)
+    assert len(folds) == 5
+    for train, val in folds:
+        assert not set(groups[train]) & set(groups[val])
+    assert sorted(np.concatenate([val for _, val in folds])) == list(range(len(groups)))
+    assert episode_folds(np.zeros(10)) is None
+
+
+def test_frame_level_features_of_one_episode_do_not_help_on_another():
+    # Features that identify the episode (an offset per episode) and targets with a per-episode offset too:
+    # the probe fitted on training episodes cannot use that on new episodes, so R² stays low.
+    rng = np.random.default_rng(3)
+
+    def data(n):
+        offsets = rng.normal(size=n)
+        x = np.repeat(offsets, 50)[:, None] + 0.01 * rng.normal(size=(50 * n, 1))
+        y = np.repeat(rng.normal(size=n), 50)[:, None] + 0.1 * rng.normal(size=(50 * n, 1))
+        return x, y, np.repeat(np.arange(n), 50)
+
+    x_train, y_train, groups = data(10)
+    x_test, y_test, _ = data(10)
+    assert linear_probe(x_train, y_train, x_test, y_test, train_groups=groups)["r2_mean"] < 0.2
+
+
+def test_latent_features_align_the_open_loop_prior_with_its_target_step():
+    from btrl.objectives import InfoNCEObjective
+    from btrl.world_model.world_model import WorldModel
+
+    torch.manual_seed(0)
+    wm = WorldModel((3, 64, 64), 2, lambda **kw: InfoNCEObjective(**kw), cnn_depth=4, deter=16, stoch=8,
+                    hidden=16, reward_units=16, reward_layers=1)
+    rng = np.random.default_rng(0)
+    length = 20
+    ep = {"obs": rng.integers(0, 255, (length, 64, 64, 3), dtype=np.uint8),
+          "action": rng.uniform(-1, 1, (length, 2)).astype(np.float32),
+          "is_first": np.arange(length) == 0}
+    feats = latent_features(wm, [ep], horizons=(1, 3))
+    assert feats["posterior"][0].shape == (length, 24)
+    assert feats["prior@1"][0].shape == (length - 1, 24) and feats["prior@3"][0].shape == (length - 3, 24)
+    # prior@k at step t equals k mean-path prior steps from the posterior at t - k.
+    with torch.no_grad():
+        obs = torch.as_tensor(ep["obs"])[None]
+        post, _ = wm.rssm.observe(wm.encode(obs), torch.as_tensor(ep["action"])[None],
+                                  torch.as_tensor(ep["is_first"])[None], sample=False)
+        t = 10
+        from btrl.world_model.rssm import RSSMState
+        state = post[:, t - 3]
+        state = RSSMState(state.mean, state.std, state.mean, state.deter)
+        for j in range(t - 2, t + 1):
+            state = wm.rssm.img_step(state, torch.as_tensor(ep["action"])[None, j])
+            state = RSSMState(state.mean, state.std, state.mean, state.deter)
+    np.testing.assert_allclose(feats["prior@3"][0][t - 3], state.feat[0].numpy(), rtol=1e-5, atol=1e-6)
+    # Mean-path filtering: the features are the same on a second call.
+    np.testing.assert_array_equal(latent_features(wm, [ep], horizons=())["posterior"][0], feats["posterior"][0])
