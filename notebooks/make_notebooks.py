@@ -14,6 +14,7 @@ from IPython.display import display
 
 from btrl.analysis import {imports}
 
+# Relative paths are also tried from the project root (this kernel starts in notebooks/).
 results = find_results(os.environ.get("BTRL_RESULTS"))  # default: newest sweep under multirun/
 figures = figures_dir(os.environ.get("BTRL_FIGURES"))  # default: figures/ at the project root
 df = load_runs(results)
@@ -25,12 +26,12 @@ RETURNS = [
         "# Return curves and aggregate scores\n\n"
         "Figure 5.1 of the report: evaluation return against environment steps for each objective (mean over "
         "seeds, 95% bootstrap band), with published curves of the matching setting dashed. Then the "
-        "interquartile mean of final returns normalised by 1000, with stratified-bootstrap CIs "
-        "(Agarwal et al., 2021).\n\n"
+        "interquartile mean of final returns normalised by 1000, with stratified-bootstrap CIs, and the "
+        "probability of improvement P(X > Y) between objectives (Agarwal et al., 2021, through rliable).\n\n"
         "Set `BTRL_RESULTS` to a results folder (default: the newest sweep under `multirun/`) and "
         "`BTRL_FIGURES` to where the PNGs go (default: `figures/`)."),
-    new_code_cell(SETUP.format(imports="aggregate, figures_dir, find_results, load_runs, plot_aggregate, "
-                                       "plot_returns, runs_table")),
+    new_code_cell(SETUP.format(imports="aggregate, figures_dir, find_results, improvement_probabilities, "
+                                       "load_runs, plot_aggregate, plot_improvement, plot_returns, runs_table")),
     new_markdown_cell("## Figure 5.1: evaluation return vs environment steps"),
     new_code_cell('fig = plot_returns(df, reference=True)\n'
                   'fig.savefig(figures / "returns.png", dpi=120, bbox_inches="tight")\n'
@@ -40,6 +41,18 @@ RETURNS = [
                   'fig.savefig(figures / "aggregate.png", dpi=120, bbox_inches="tight")\n'
                   'display(fig)\n'
                   'aggregate(df, metrics=("iqm", "mean", "median"))'),
+    new_markdown_cell("## Probability of improvement\n\n"
+                      "P(X > Y): the probability that a run of X ends with a higher eval return than a run of Y on "
+                      "the same task, averaged over tasks; 0.5 is no difference. The interval is a stratified "
+                      "bootstrap over runs."),
+    new_code_cell('table = improvement_probabilities(df)\n'
+                  'if len(table):\n'
+                  '    fig = plot_improvement(df)\n'
+                  '    fig.savefig(figures / "probability_of_improvement.png", dpi=120, bbox_inches="tight")\n'
+                  '    display(fig)\n'
+                  'else:\n'
+                  '    print("one objective only: nothing to compare")\n'
+                  'table'),
 ]
 
 ABLATIONS = [

@@ -35,6 +35,9 @@ from btrl.analysis import (
     plot_ablation,
     plot_aggregate,
     plot_returns,
+    figures_dir,
+    improvement_probabilities,
+    probability_of_improvement,
     read_metrics,
     runs_table,
     save_all,
@@ -236,10 +239,25 @@ def test_find_results_picks_newest_multirun(tmp_path):
     os.utime(old / "multirun.yaml", (1e9, 1e9))
     (repo / "notebooks").mkdir()
     assert find_results(start=repo / "notebooks") == new
-    assert find_results("somewhere/else") == Path("somewhere/else")
     (tmp_path / "elsewhere").mkdir()
     with pytest.raises(ConfigError, match="BTRL_RESULTS"):
         find_results(start=tmp_path / "elsewhere")
+
+
+def test_relative_results_are_found_from_notebooks_too(tmp_path):
+    """BTRL_RESULTS=multirun/... is written from the project root; the Jupyter kernel starts in notebooks/."""
+    repo = tmp_path / "repo"
+    sweep = make_fake_multirun(repo / "multirun" / "2024-01-01" / "10-00-00", jobs=[{"seed": 0}])
+    (repo / "setup.cfg").write_text("[metadata]\n")
+    (repo / "notebooks").mkdir()
+    relative = "multirun/2024-01-01/10-00-00"
+    assert find_results(relative, start=repo / "notebooks") == sweep
+    assert find_results(relative, start=repo) == sweep
+    with pytest.raises(ConfigError) as info:
+        find_results("multirun/nope", start=repo / "notebooks")
+    message = str(info.value)
+    assert f"tried {repo / 'notebooks' / 'multirun/nope'}, {repo / 'multirun/nope'}" in message
+    assert figures_dir("figs", start=repo / "notebooks") == repo / "figs"  # not notebooks/figs
 
 
 # --------------------------------------------------------------------------------------------- statistics
@@ -290,6 +308,48 @@ def test_stratified_bootstrap_ci():
     assert stratified_bootstrap_ci({"a": [0.5, 0.5]}, "mean") == pytest.approx((0.5, 0.5, 0.5))
 
 
+TODAYS_SCORES = {"cheetah_run": [0.6251, 0.8972, 0.7757, 0.2252, 0.3002], "walker_run": [0.8736, 0.0053, 0.8212],
+                 "cup_catch": [0.7971, 0.4679, 0.303, 0.2784]}
+
+
+@pytest.mark.parametrize("metric, expected", [
+    # btrl's hand-written IQM / mean / median before they became rliable's (commit 'btrl.analysis through rliable')
+    ("iqm", (0.5448333333333333, 0.30885, 0.7729287499999997)),
+    ("mean", (0.530825, 0.36606041666666667, 0.6867058333333332)),
+    ("median", (0.5465, 0.2893, 0.7971)),
+])
+def test_rliable_metrics_give_todays_numbers(metric, expected):
+    from rliable import metrics
+
+    assert stratified_bootstrap_ci(TODAYS_SCORES, metric, n_boot=2000, seed=0) == pytest.approx(expected, rel=1e-12)
+    pooled = np.concatenate(list(TODAYS_SCORES.values()))
+    assert iqm(pooled) == pytest.approx(metrics.aggregate_iqm(pooled[None, :]))
+
+
+def test_probability_of_improvement_by_hand_and_by_rliable():
+    from rliable import metrics
+
+    x, y = {"a": [1.0, 2.0, 3.0], "b": [5.0, 6.0]}, {"a": [0.0, 2.5], "b": [5.0, 7.0, 8.0]}
+    # a: 4 of 6 pairs won; b: one won (6 > 5) and one tie (5 = 5) of 6 -> (4/6 + 1.5/6) / 2
+    point, low, high = probability_of_improvement(x, y, n_boot=2000)
+    assert point == pytest.approx((4 / 6 + 1.5 / 6) / 2) and low <= point <= high
+    assert point == pytest.approx(np.mean([metrics.probability_of_improvement(np.array(x[t])[:, None],
+                                                                               np.array(y[t])[:, None])
+                                           for t in "ab"]))
+    flip, *_ = probability_of_improvement(y, x, n_boot=10)
+    assert flip == pytest.approx(1 - point)
+    # Clearly separated runs: the interval excludes 0.5.
+    p, lo, hi = probability_of_improvement({"t": [9, 10, 11, 12]}, {"t": [1, 2, 3, 4]}, n_boot=500)
+    assert p == 1.0 and lo > 0.5
+
+
+def test_improvement_table_of_a_multirun(tmp_path):
+    df = load_runs(make_fake_multirun(tmp_path / "m"))  # cvrl 600 > btrl 450 > dreamer 200, 2 tasks × 3 seeds
+    table = improvement_probabilities(df, n_boot=200).set_index(["x", "y"])
+    assert len(table) == 6 and (table["tasks"] == 2).all()
+    assert table.loc[("cvrl", "dreamer"), "estimate"] == 1.0 and table.loc[("dreamer", "btrl"), "estimate"] == 0.0
+
+
 def test_aggregate_normalises_final_returns(tmp_path):
     for seed in range(3):
         write_run(tmp_path / f"b{seed}", objective="btrl", seed=seed, steps=[1000, 2000], eval_every=1)
@@ -323,12 +383,15 @@ def test_plots_and_save_all(tmp_path):
             for t in ("cheetah_run", "walker_run") for s in (0, 1)]
     root = make_fake_multirun(tmp_path / "sweep", jobs + ablation_jobs("objective.lambd", [0.01, 0.1]))
     df = load_runs(root)
-    fig = plot_returns(df, reference=True, n_boot=200)
+    fig = plot_returns(df, reference=True, n_boot=200, lines={"goal": 300.0})
     axes = [ax for ax in fig.axes if ax.get_visible()]
-    assert [ax.get_title() for ax in axes] == ["cheetah_run", "walker_run"]
+    assert [ax.get_title() for ax in axes] == ["cheetah_run\n(builtin background)", "walker_run\n(builtin background)"]
     labels = [line.get_label() for line in axes[0].get_lines()]
-    assert labels[:2] == ["btrl", "dreamer"] and any("published, natural" in lab for lab in labels)
-    assert all(line.get_xdata().max() <= 51000 for line in axes[0].get_lines())  # clipped to our range
+    # The lambd=0.1 runs are another configuration: their own curve, not pooled into btrl's.
+    assert labels[:3] == ["btrl [objective.lambd=0.01]", "btrl [objective.lambd=0.1]", "dreamer"]
+    assert any("published, natural" in lab for lab in labels) and "goal" in labels
+    assert [line.get_label() for line in axes[1].get_lines()][:2] == ["btrl", "dreamer"]  # one config each
+    assert all(np.max(line.get_xdata()) <= 51000 for line in axes[0].get_lines())  # clipped to our range
     fig = plot_ablation(df, "objective.lambd", n_boot=200)
     assert [line.get_label() for line in fig.axes[0].get_lines()] == ["objective.lambd=0.01",
                                                                        "objective.lambd=0.1"]
@@ -337,9 +400,68 @@ def test_plots_and_save_all(tmp_path):
         plot_ablation(df, "objective.nope")
 
     paths = save_all(df, tmp_path / "figs")
-    assert sorted(p.name for p in paths) == ["ablation_objective_lambd.png", "aggregate.png", "returns.png",
-                                             "train_returns.png"]
+    assert sorted(p.name for p in paths) == ["ablation_objective_lambd.png", "aggregate.png",
+                                             "probability_of_improvement.png", "returns.png", "train_returns.png"]
     assert all(_is_png(p) for p in paths)
+
+
+def test_configs_that_differ_beyond_the_seed_are_separate_and_incidental_keys_are_no_ablation(tmp_path):
+    """An experiment=cpu run and a full-size run are two curves; device / paths / callbacks are no ablation."""
+    small = {"model": {"cnn_depth": 16, "deter": 100, "stoch": 20, "hidden": 100}, "trainer": {"batch_size": 16}}
+    for seed in (0, 1):
+        write_run(tmp_path / f"full{seed}", seed=seed, overrides={"device": "cpu", "callbacks.evaluate.every": 5000})
+        run = write_run(tmp_path / f"cpu{seed}", seed=seed, overrides={"device": "cuda"})
+        config = yaml.safe_load((run / ".hydra" / "config.yaml").read_text())
+        config.update(small)
+        (run / ".hydra" / "config.yaml").write_text(yaml.safe_dump(config))
+        overrides = yaml.safe_load((run / ".hydra" / "overrides.yaml").read_text())
+        (run / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides + ["experiment=cpu",
+                                                                                   "hydra.run.dir=/x/y"]))
+    write_run(tmp_path / "other_videos", seed=0, background="/data/videos",
+              overrides={"background.source": "/data/videos"})
+    df = load_runs(tmp_path)
+    runs = runs_table(df)
+    runs = runs.set_index(runs["run"].map(lambda r: Path(r).name))
+    assert runs.loc["cpu0", "config"] == runs.loc["cpu1", "config"] == "experiment=cpu"
+    assert runs.loc["full0", "config"] == "default config"
+    assert ablation_keys(df) == [] and "device" not in df.columns and "background.source" not in df.columns
+    assert runs.loc["other_videos", "config"] == ""  # alone in its background: nothing to tell apart
+    (builtin,) = [ax for ax in plot_returns(df, n_boot=50).axes if "builtin" in ax.get_title()]
+    assert [line.get_label() for line in builtin.get_lines()] == ["btrl [default config]", "btrl [experiment=cpu]"]
+    assert len(plot_aggregate(df, n_boot=50).axes[0].get_yticks()) == 3
+
+
+def _tick_boxes_overlap(fig) -> bool:
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes:
+        boxes = [t.get_window_extent(renderer) for t in ax.get_xticklabels() if t.get_text() and t.get_visible()]
+        if any(a.overlaps(b) for a, b in zip(boxes, boxes[1:])):
+            return True
+    return False
+
+
+def test_aggregate_ticks_are_readable_and_bars_clear_of_the_edges(tmp_path):
+    # Returns about 1 (scores ~0.001): the range is tiny, as the learn check's.
+    for seed in range(3):
+        write_run(tmp_path / f"r{seed}", seed=seed, final=1.0 + 0.02 * seed)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = plot_aggregate(load_runs(tmp_path), n_boot=200)
+    FigureCanvasAgg(fig).draw()
+    assert not _tick_boxes_overlap(fig)
+    for ax in fig.axes:
+        assert 2 <= len([t for t in ax.get_xticklabels() if t.get_text()]) <= 6
+        (left, right), bars = ax.get_xlim(), [p.get_x() for p in ax.patches] + [p.get_x() + p.get_width()
+                                                                                  for p in ax.patches]
+        margin = 0.05 * (max(bars) - min(bars) or 1e-3)
+        assert left < min(bars) - margin / 2 and right > max(bars) + margin / 2
+
+
+def test_reference_without_a_matching_curve_says_so(tmp_path):
+    write_run(tmp_path / "run", task="hopper_hop", background="builtin")  # no natural-background curve
+    with pytest.warns(UserWarning, match=r"no published curve for hopper_hop \(builtin, up to 50,000 env steps\); "
+                                         r"published curves: clean: cartpole_swingup, .*hopper_hop.*; natural"):
+        plot_returns(load_runs(tmp_path), reference=True, n_boot=50)
 
 
 # --------------------------------------------------------------------------------------------------- CLI
@@ -355,8 +477,17 @@ def test_cli_on_fake_multirun(tmp_path):
     result = _cli(str(root), "--out", str(tmp_path / "out"), "--reference")
     assert result.returncode == 0, result.stderr
     printed = [Path(line) for line in result.stdout.splitlines()]
-    assert {p.name for p in printed} == {"returns.png", "aggregate.png", "train_returns.png"}
-    assert all(_is_png(p) for p in printed)
+    assert {p.name for p in printed} == {"returns.png", "aggregate.png", "probability_of_improvement.png",
+                                         "train_returns.png"}
+    assert all(_is_png(p) for p in printed) and all(p.parent == tmp_path / "out" for p in printed)
+
+    # Without --out: <input>/figures, not the repository's figures/. A run without evaluations is named.
+    write_run(root / "9", seed=9, steps=[1000], eval_every=5)
+    result = _cli(str(root))
+    assert result.returncode == 0, result.stderr
+    assert {Path(line).parent for line in result.stdout.splitlines()} == {root / "figures"}
+    assert f"btrl-plot: note: 1 run(s) have no evaluation yet and are not in the eval figures: {root / '9'}" in (
+        result.stderr)
 
     (tmp_path / "empty").mkdir()
     result = _cli(str(tmp_path / "empty"), "--out", str(tmp_path / "out2"))

@@ -61,9 +61,15 @@ def test_notebooks_are_stored_without_outputs():
 
 
 def test_plot_returns_notebook(fake_results, tmp_path):
-    nb = run_notebook("plot_returns.ipynb", fake_results, tmp_path / "figs")
-    assert _png(tmp_path / "figs" / "returns.png") and _png(tmp_path / "figs" / "aggregate.png")
+    # BTRL_RESULTS relative to the project root, as the README writes it; the kernel starts in notebooks/.
+    relative = os.path.relpath(fake_results, NOTEBOOKS.parent)
+    assert not (NOTEBOOKS / relative).exists()
+    nb = run_notebook("plot_returns.ipynb", relative, tmp_path / "figs")
+    for name in ("returns.png", "aggregate.png", "probability_of_improvement.png"):
+        assert _png(tmp_path / "figs" / name), name
     assert _has_image_output(nb)
+    table = nb.cells[-1]["outputs"][-1]["data"]["text/plain"]
+    assert "cvrl" in table and "dreamer" in table and "estimate" in table
 
 
 def test_ablations_notebook(fake_results, tmp_path):

@@ -1,10 +1,16 @@
-"""`btrl-plot PATH [PATH...] --out DIR [--reference]`: load runs, write every figure, print the PNG paths."""
+"""`btrl-plot PATH [PATH...] [--out DIR] [--reference]`: load runs, write every figure, print the PNG paths.
+
+Figures go to `<first PATH>/figures` unless --out says otherwise; notes (runs without evaluations, panels
+without a published curve) are one line each on stderr.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from collections.abc import Sequence
+from pathlib import Path
 
 from btrl.analysis.plots import save_all
 from btrl.analysis.runs import load_runs
@@ -12,19 +18,29 @@ from btrl.analysis.runs import load_runs
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `btrl-plot` console script; returns the exit status."""
-    parser = argparse.ArgumentParser(prog="btrl-plot", description=__doc__.split(":", 1)[1].strip())
+    parser = argparse.ArgumentParser(prog="btrl-plot", description=__doc__.split(":", 1)[1].split("\n\n")[0].strip())
     parser.add_argument("paths", nargs="+", metavar="PATH",
                         help="run directory, multirun folder, or a folder holding several")
-    parser.add_argument("--out", default="figures", metavar="DIR", help="output folder (default: figures)")
+    parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default: <first PATH>/figures)")
     parser.add_argument("--reference", action="store_true", help="overlay published curves (dashed)")
     parser.add_argument("--dpi", type=int, default=120)
     args = parser.parse_args(argv)
+    first = Path(args.paths[0])
+    out = Path(args.out) if args.out else (first.parent if first.is_file() else first) / "figures"
     try:
-        df = load_runs(args.paths)
-        paths = save_all(df, args.out, reference=args.reference, dpi=args.dpi)
+        with warnings.catch_warnings(record=True) as notes:
+            warnings.simplefilter("always")
+            df = load_runs(args.paths)
+            paths = save_all(df, out, reference=args.reference, dpi=args.dpi)
     except ValueError as e:  # ConfigError and other bad-input errors: one line, non-zero exit
         print(f"btrl-plot: error: {e}", file=sys.stderr)
         return 1
+    seen = set()
+    for note in notes:
+        text = str(note.message)
+        if issubclass(note.category, UserWarning) and text not in seen:
+            seen.add(text)
+            print(f"btrl-plot: note: {text}", file=sys.stderr)
     for path in paths:
         print(path)
     return 0

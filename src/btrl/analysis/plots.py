@@ -8,6 +8,7 @@ over runs (seeds) with a 95% bootstrap band; one panel per task (and background,
 from __future__ import annotations
 
 import re
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,11 +16,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
-from matplotlib.ticker import EngFormatter
+from matplotlib.ticker import EngFormatter, FormatStrFormatter, MaxNLocator
 
-from btrl.analysis.reference import reference_curves, reference_kind
+from btrl.analysis.reference import reference_curves, reference_kind, reference_summary
 from btrl.analysis.runs import ablation_keys, ablation_runs, eval_returns
-from btrl.analysis.stats import DMC_MAX_RETURN, N_BOOT, aggregate, mean_and_band
+from btrl.analysis.stats import DMC_MAX_RETURN, N_BOOT, aggregate, improvement_probabilities, mean_and_band
 from btrl.errors import ConfigError
 
 # Fixed colours for the report's methods so they match across figures; others take the next free colour.
@@ -54,7 +55,8 @@ def _panel_keys(df: pd.DataFrame) -> tuple[list[tuple[str, str]], bool]:
 
 
 def _style_axis(ax, task: str, background: str, show_background: bool, ylabel: str) -> None:
-    ax.set_title(f"{task}\n({background})" if show_background else task)
+    # The background always: clean and natural runs of one task must not look alike.
+    ax.set_title(f"{task}\n({background} background)")
     ax.set_xlabel("environment steps")
     ax.set_ylabel(ylabel)
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
@@ -77,13 +79,19 @@ def _band(ax, curve: pd.DataFrame, color: str, label: str) -> None:
     ax.fill_between(curve["step"], curve["low"], curve["high"], color=color, alpha=0.2, lw=0)
 
 
-def _overlay_reference(ax, task: str, background: str, max_step: float) -> None:
+def _overlay_reference(ax, task: str, background: str, max_step: float) -> bool:
+    """Dashed published curves of the matching setting up to `max_step`; False when there is none to draw."""
     curves = reference_curves(task=task, background=reference_kind(background))
     curves = curves[curves["env_step"] <= max_step * 1.02]
     kind = reference_kind(background)
     for i, (method, curve) in enumerate(curves.groupby("method", sort=True)):
         ax.plot(curve["env_step"], curve["eval_return"], ls="--", lw=1.2,
                 color=_REFERENCE_COLORS[i % len(_REFERENCE_COLORS)], label=f"{method} (published, {kind})")
+    return not curves.empty
+
+
+def _series_label(objective: str, config: str) -> str:
+    return f"{objective} [{config}]" if config else str(objective)
 
 
 def _returns(df: pd.DataFrame, tag: str) -> pd.DataFrame:
@@ -95,11 +103,14 @@ def _returns(df: pd.DataFrame, tag: str) -> pd.DataFrame:
 
 def plot_returns(df: pd.DataFrame, tag: str = "eval/return", tasks: Sequence[str] | None = None,
                  objectives: Sequence[str] | None = None, reference: bool = False, n_boot: int = N_BOOT,
-                 ci: float = 0.95, seed: int = 0) -> Figure:
+                 ci: float = 0.95, seed: int = 0, lines: Mapping[str, float] | None = None) -> Figure:
     """Return vs environment steps, one panel per task, one colour per objective (Figure 5.1).
 
-    Lines are means over runs, bands the `ci` bootstrap interval; `reference=True` adds the published
-    curves (dashed) of the matching setting (clean or natural backgrounds) up to the runs' last step.
+    Lines are means over runs, bands the `ci` bootstrap interval. Runs whose configs differ beyond the seed
+    (the `config` column of `load_runs`) are separate curves, `objective [what differs]`. `reference=True`
+    adds the published curves (dashed) of the matching setting (clean or natural backgrounds) up to the runs'
+    last step, and warns naming the panels that have none. `lines` draws horizontal lines in every panel,
+    e.g. `{"goal: 3x random": 127.8}`.
     """
     returns = _returns(df, tag)
     if tasks is not None:
@@ -108,19 +119,31 @@ def plot_returns(df: pd.DataFrame, tag: str = "eval/return", tasks: Sequence[str
         returns = returns[returns["objective"].isin(objectives)]
     if returns.empty:
         raise ConfigError(f"no runs left after filtering tasks={tasks} objectives={objectives}")
-    curves = mean_and_band(returns, by=["task", "background", "objective"], n_boot=n_boot, ci=ci, seed=seed)
+    returns = returns.assign(_series=[_series_label(o, c) for o, c in zip(returns["objective"], returns["config"])])
+    curves = mean_and_band(returns, by=["task", "background", "objective", "_series"], n_boot=n_boot, ci=ci,
+                           seed=seed)
     colors = objective_colors(curves["objective"].unique())
     keys, show_background = _panel_keys(returns)
     fig, axes = _figure(len(keys))
+    missing = []
     for ax, (task, background) in zip(axes, keys):
         panel = curves[(curves["task"] == task) & (curves["background"] == background)]
-        for objective, curve in panel.groupby("objective", sort=True):
+        series = panel[["objective", "_series"]].drop_duplicates().itertuples(index=False, name=None)
+        for k, (objective, name) in enumerate(sorted(series)):
+            curve = panel[panel["_series"] == name]
             runs = returns[(returns["task"] == task) & (returns["background"] == background)
-                           & (returns["objective"] == objective)]["run"].nunique()
-            _band(ax, curve, colors[objective], f"{objective} (n={runs})" if len(keys) == 1 else objective)
-        if reference:
-            _overlay_reference(ax, task, background, panel["step"].max())
+                           & (returns["_series"] == name)]["run"].nunique()
+            _band(ax, curve, colors[objective], f"{name} (n={runs})" if len(keys) == 1 else name)
+            if k and panel[panel["objective"] == objective]["_series"].nunique() > 1:
+                ax.get_lines()[-1].set_linestyle((0, (5, 1 + k)))  # same objective, other config: dashes
+        if reference and not _overlay_reference(ax, task, background, panel["step"].max()):
+            missing.append(f"{task} ({background}, up to {panel['step'].max():,} env steps)")
+        for i, (name, value) in enumerate((lines or {}).items()):
+            ax.axhline(value, color="black", ls=":", lw=1.2, label=name, alpha=0.8 - 0.2 * i)
         _style_axis(ax, task, background, show_background, "eval return" if tag == "eval/return" else tag)
+    if missing:
+        warnings.warn(f"no published curve for {'; '.join(missing)}; published curves: {reference_summary()}",
+                      stacklevel=2)
     _legend(fig, axes)
     return fig
 
@@ -187,17 +210,36 @@ def _ablation_colors(n: int) -> list:
     return [cmap(x) for x in np.linspace(0.0, 0.85, n)] if n > 1 else [cmap(0.0)]
 
 
+def _group_columns(returns: pd.DataFrame) -> list[str]:
+    """objective, plus background and config where the runs have several."""
+    by = ["objective"]
+    by += ["background"] if returns["background"].nunique() > 1 else []
+    by += ["config"] if (returns["config"] != "").any() else []
+    return by
+
+
+def _score_axis(ax, low: float, high: float) -> None:
+    """A few readable ticks on a padded range: bars never sit on the edges, labels never run together."""
+    span = high - low
+    pad = 0.08 * span if span > 0 else max(abs(high) * 0.05, 1e-3)
+    ax.set_xlim(low - pad, high + pad)
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=4, min_n_ticks=2))
+    ax.xaxis.set_major_formatter(FormatStrFormatter("%.3g"))
+
+
 def plot_aggregate(df: pd.DataFrame, metrics: Sequence[str] = ("iqm", "mean"), last: int = 1,
                    max_step: int | None = None, n_boot: int = N_BOOT, ci: float = 0.95, seed: int = 0) -> Figure:
     """IQM (and mean) of final eval returns normalised by 1000, per objective, with stratified-bootstrap CIs.
 
-    Each run contributes the mean of its last `last` evaluations (at steps ≤ `max_step` if given).
+    Each run contributes the mean of its last `last` evaluations (at steps ≤ `max_step` if given); runs of
+    different configs (the `config` column) are separate bars.
     """
     returns = _returns(df, "eval/return")
-    by = ["objective"] + (["background"] if returns["background"].nunique() > 1 else [])
+    by = _group_columns(returns)
     table = aggregate(returns, by=by, metrics=metrics, last=last, max_step=max_step, n_boot=n_boot, ci=ci,
                       seed=seed)
-    table["label"] = table[by].astype(str).agg(" / ".join, axis=1)
+    table["label"] = [_series_label(o, " / ".join(str(r[c]) for c in by[1:] if r[c] != ""))
+                      for o, (_, r) in zip(table["objective"], table.iterrows())]
     labels = sorted(table["label"].unique())
     colors = objective_colors(table["objective"].unique())
     fig = Figure(figsize=(3.6 * len(metrics), 0.55 * len(labels) + 1.6), layout="constrained")
@@ -212,9 +254,40 @@ def plot_aggregate(df: pd.DataFrame, metrics: Sequence[str] = ("iqm", "mean"), l
         ax.set_yticks(range(len(labels)), labels)
         ax.set_title({"iqm": "IQM"}.get(metric, metric.capitalize()))
         ax.set_xlabel(f"normalised score (return / {DMC_MAX_RETURN:g})")
+        _score_axis(ax, float(rows["low"].min()), float(rows["high"].max()))
         ax.grid(axis="x", alpha=0.3)
     tasks, runs = table["tasks"].max(), table["runs"].sum() // max(len(metrics), 1)
     fig.suptitle(f"Final eval return: {tasks} task(s), {runs} run(s), {ci:.0%} stratified bootstrap CIs",
+                 fontsize="medium")
+    return fig
+
+
+def plot_improvement(df: pd.DataFrame, last: int = 1, max_step: int | None = None, n_boot: int = N_BOOT,
+                     ci: float = 0.95, seed: int = 0) -> Figure:
+    """P(X > Y) of final eval returns for every pair of objectives (rliable's probability of improvement).
+
+    One bar per ordered pair (the pairs with X first in alphabetical order), the `ci` stratified-bootstrap
+    interval as the bar and the estimate as the tick; 0.5 (no difference) dotted. Raises ConfigError when
+    fewer than two objectives share a task.
+    """
+    returns = _returns(df, "eval/return")
+    table = improvement_probabilities(returns, by=_group_columns(returns), last=last, max_step=max_step,
+                                      n_boot=n_boot, ci=ci, seed=seed)
+    table = table[table["x"] < table["y"]]  # P(Y > X) = 1 - P(X > Y): one of each pair
+    if table.empty:
+        raise ConfigError("no two objectives (or configs) share a task: no probability of improvement")
+    fig = Figure(figsize=(6.0, 0.55 * len(table) + 1.6), layout="constrained")
+    ax = fig.subplots()
+    labels = [f"P({x} > {y})" for x, y in zip(table["x"], table["y"])]
+    for i, row in enumerate(table.itertuples(index=False)):
+        ax.barh(i, row.high - row.low, left=row.low, height=0.6, color="tab:purple", alpha=0.5)
+        ax.plot([row.estimate] * 2, [i - 0.3, i + 0.3], color="black", lw=1.5)
+    ax.axvline(0.5, color="gray", ls=":", lw=1.2)
+    ax.set_yticks(range(len(labels)), labels)
+    ax.set_xlim(0, 1)
+    ax.set_xlabel("probability of improvement (a run of X beats a run of Y on the same task)")
+    ax.grid(axis="x", alpha=0.3)
+    fig.suptitle(f"Final eval return, {int(table['tasks'].max())} task(s), {ci:.0%} stratified bootstrap CIs",
                  fontsize="medium")
     return fig
 
@@ -227,14 +300,24 @@ def ablation_filename(key: str) -> str:
 def save_all(df: pd.DataFrame, out_dir: str | Path, reference: bool = False, dpi: int = 120) -> list[Path]:
     """Write every figure the data supports to `out_dir`; returns the PNG paths.
 
-    returns.png and aggregate.png (eval returns), ablation_<key>.png per override key with several values,
-    train_returns.png (training episode returns). Raises ConfigError if there is nothing to plot.
+    returns.png and aggregate.png (eval returns), probability_of_improvement.png (two or more objectives on a
+    task), ablation_<key>.png per override key with several values, train_returns.png (training episode
+    returns). Warns naming the runs that have no evaluation yet. Raises ConfigError if there is nothing to plot.
     """
     tags = set(df["tag"].unique())
     figures: list[tuple[str, Figure]] = []
     if "eval/return" in tags:
+        evaluated = set(df[df["tag"] == "eval/return"]["run"])
+        unevaluated = [r for r in df["run"].unique() if r not in evaluated]
+        if unevaluated:
+            warnings.warn(f"{len(unevaluated)} run(s) have no evaluation yet and are not in the eval figures: "
+                          + ", ".join(unevaluated), stacklevel=2)
         figures.append(("returns.png", plot_returns(df, reference=reference)))
         figures.append(("aggregate.png", plot_aggregate(df)))
+        try:
+            figures.append(("probability_of_improvement.png", plot_improvement(df)))
+        except ConfigError:
+            pass  # one objective only: nothing to compare
         for key in ablation_keys(df):
             figures.append((ablation_filename(key), plot_ablation(df, key)))
     if "train/return" in tags:

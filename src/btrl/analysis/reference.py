@@ -62,3 +62,11 @@ def reference_curves(task: str | None = None, method: str | None = None,
     df = load_reference(task, method, background)
     return (df.groupby(["background", "task", "method", "env_step"], as_index=False)
               .agg(eval_return=("eval_return", "mean"), n=("seed", "nunique")))
+
+
+def reference_summary() -> str:
+    """One line naming, per background setting, the tasks that have published curves."""
+    table = _table()
+    parts = [f"{background}: {', '.join(sorted(group['task'].unique()))} (from {group['env_step'].min():,} "
+             "env steps)" for background, group in table.groupby("background", sort=True)]
+    return "; ".join(parts)

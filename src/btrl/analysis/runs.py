@@ -12,9 +12,13 @@ filters and groups by:
     background  str    likewise
     seed        Int64  from run.json, else .hydra/config.yaml, else the overrides (<NA> if none)
     overrides   str    the run's Hydra overrides, comma-joined ("" if none)
+    config      str    "" when every run of its (objective, task, background) has the same config besides the
+                       seed and incidental keys (INCIDENTAL_KEYS); else what tells this run's config apart,
+                       e.g. "objective.lambd=0.1" or "experiment=cpu" — plots draw each config as its own curve
     <key>...           one column per override key other than objective/task/background/seed/hydra.*
                        (e.g. `objective.proj_dim`), numeric where every value parses as a number; a run
-                       that did not override a key gets its value from its own `.hydra/config.yaml`
+                       that did not override a key gets its value from its own `.hydra/config.yaml`.
+                       Incidental keys (device, resume, callbacks, ...) and path values are left out
     step        int64  environment steps
     time        float  seconds since the run started
     tag         str    e.g. `eval/return`, `train/return`, `loss/model`
@@ -39,7 +43,13 @@ import yaml
 from btrl.errors import ConfigError
 
 METRICS_FILE = "metrics.jsonl"
-RUN_COLUMNS = ["run", "objective", "task", "background", "seed", "overrides"]
+RUN_COLUMNS = ["run", "objective", "task", "background", "seed", "overrides", "config"]
+# Keys (and their subkeys) that do not make a run a different experiment: where and how long it ran, what
+# it logged. They never split curves and never become ablation columns.
+INCIDENTAL_KEYS = ("seed", "device", "resume", "hydra", "callbacks", "logger", "trainer.steps",
+                   "trainer.log_every", "trainer.max_nonfinite", "trainer.num_envs", "agent.compile",
+                   "agent.compile_mode", "env.cache_mb", "replay.capacity_frames")
+MAX_LABEL_KEYS = 3  # a config label lists at most this many differing keys
 VALUE_COLUMNS = ["step", "time", "tag", "value"]
 _META_KEYS = ("objective", "task", "background", "seed")
 _SKIP_DIRS = {".hydra", "episodes", "replay", "checkpoints", "tb", "tensorboard", "videos", "__pycache__", "wandb"}
@@ -73,15 +83,33 @@ def _natural_key(path: Path) -> tuple:
     return tuple((0, int(part), "") if part.isdigit() else (1, 0, part) for part in path.parts)
 
 
+_ROOT_MARKERS = ("setup.cfg", "pyproject.toml")
+
+
+def project_root(start: str | Path | None = None) -> Path | None:
+    """The nearest of `start` (default: the working directory) and its parents holding setup.cfg or pyproject.toml."""
+    start = Path(start or Path.cwd()).resolve()
+    return next((f for f in (start, *start.parents) if any((f / m).exists() for m in _ROOT_MARKERS)), None)
+
+
 def find_results(path: str | Path | None = None, start: str | Path | None = None) -> Path:
     """The results folder to analyse: `path` if given, else the newest multirun under the nearest `multirun/`.
 
-    The nearest `multirun/` is searched in `start` (default: the working directory) and its parents, so a
-    notebook run from `notebooks/` finds the repository's `multirun/`. Newest = the `multirun.yaml` written
+    A relative `path` is tried against `start` (default: the working directory), then against the project
+    root — a Jupyter kernel starts in `notebooks/`, while `BTRL_RESULTS=multirun/...` was written from the
+    root. The nearest `multirun/` is searched in `start` and its parents. Newest = the `multirun.yaml` written
     last; without any, the most recently modified folder that contains runs.
     """
     if path:
-        return Path(path).expanduser()
+        path = Path(path).expanduser()
+        tried = [path] if path.is_absolute() else [Path(start or Path.cwd()).resolve() / path]
+        root = project_root(start)
+        if not path.is_absolute() and root is not None and root / path not in tried:
+            tried.append(root / path)
+        for candidate in tried:
+            if candidate.exists():
+                return candidate
+        raise ConfigError(f"results folder {str(path)!r} does not exist (tried {', '.join(map(str, tried))})")
     start = Path(start or Path.cwd()).resolve()
     for folder in (start, *start.parents):
         root = folder / "multirun"
@@ -100,10 +128,14 @@ def figures_dir(path: str | Path | None = None, start: str | Path | None = None)
     """Folder for figures (created): `path` if given, else `figures/` at the project root.
 
     The project root is the nearest of `start` (default: the working directory) and its parents holding
-    `multirun/`, `setup.cfg` or `pyproject.toml`; the working directory when there is none.
+    `multirun/`, `setup.cfg` or `pyproject.toml`; the working directory when there is none. A relative
+    `path` is taken from the project root (as BTRL_RESULTS is), not from the kernel's `notebooks/`.
     """
     if path:
         folder = Path(path).expanduser()
+        root = project_root(start)
+        if not folder.is_absolute() and root is not None:
+            folder = root / folder
     else:
         start = Path(start or Path.cwd()).resolve()
         markers = ("multirun", "setup.cfg", "pyproject.toml")
@@ -233,9 +265,63 @@ def read_run_info(run_dir: str | Path) -> dict[str, Any]:
         info["seed"] = None
     info["overrides"] = [str(o) for o in overrides if not str(o).lstrip("+~").startswith("hydra.")]
     info["overrides_dict"] = {k: v for k, v in parsed.items()
-                              if k not in _META_KEYS and not k.startswith("hydra.")}
+                              if k not in _META_KEYS and not is_incidental(k) and not _is_path(v)}
     info["config"] = config if isinstance(config, dict) else {}
     return info
+
+
+def is_incidental(key: str) -> bool:
+    """Whether a config key is one of INCIDENTAL_KEYS or below one (`callbacks.evaluate.every`)."""
+    return any(key == k or key.startswith(k + ".") or key.startswith(k + "/") for k in INCIDENTAL_KEYS)
+
+
+def _is_path(value: Any) -> bool:
+    return isinstance(value, str) and ("/" in value or "\\" in value)
+
+
+def _flatten(config: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(config, dict):
+        return {prefix[:-1]: config} if prefix else {}
+    flat: dict[str, Any] = {}
+    for key, value in config.items():
+        flat.update(_flatten(value, f"{prefix}{key}."))
+    return flat
+
+
+def config_labels(infos: list[dict[str, Any]]) -> list[str]:
+    """One label per run: '' where its group (objective, task, background) has one config, else what differs.
+
+    Configs are compared without the seed and INCIDENTAL_KEYS. The label lists the differing keys
+    (`objective.lambd=0.1`), or, when more than MAX_LABEL_KEYS differ, the run's own overrides that not
+    every run of the group shares (`experiment=cpu`; 'default config' if it has none).
+    """
+    flats = [{k: v for k, v in _flatten(info["config"]).items() if not is_incidental(k)} for info in infos]
+    labels = [""] * len(infos)
+    groups: dict[tuple, list[int]] = {}
+    for i, info in enumerate(infos):
+        groups.setdefault((info["objective"], info["task"], info["background"]), []).append(i)
+    for members in groups.values():
+        distinct = {repr(sorted(flats[i].items(), key=str)) for i in members}
+        if len(distinct) < 2:
+            continue
+        keys = sorted({k for i in members for k in flats[i]
+                       if len({repr(flats[j].get(k)) for j in members}) > 1})
+        if len(keys) <= MAX_LABEL_KEYS:
+            for i in members:
+                labels[i] = ", ".join(f"{k}={_format(flats[i].get(k))}" for k in keys)
+            continue
+        overrides = [[o for o in infos[i]["overrides"] if o.split("=", 1)[0].lstrip("+~") not in _META_KEYS
+                      and not is_incidental(o.split("=", 1)[0].lstrip("+~"))] for i in members]
+        shared = set.intersection(*map(set, overrides))
+        for i, own in zip(members, overrides):
+            labels[i] = ", ".join(o for o in own if o not in shared) or "default config"
+    return labels
+
+
+def _format(value: Any) -> str:
+    if isinstance(value, float) and value.is_integer():
+        return str(int(value))
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def _lookup_dict(config: Any, dotted: str) -> dict:
@@ -275,10 +361,10 @@ def load_runs(paths: str | Path | Iterable[str | Path]) -> pd.DataFrame:
 
     keys = sorted({k for info in infos for k in info["overrides_dict"]})
     meta = []
-    for frame, info in zip(frames, infos):
+    for frame, info, label in zip(frames, infos, config_labels(infos)):
         row = {"run": frame["run"].iat[0], "objective": info["objective"], "task": info["task"],
                "background": info["background"], "seed": info["seed"],
-               "overrides": ",".join(info["overrides"])}
+               "overrides": ",".join(info["overrides"]), "config": label}
         for key in keys:
             value = info["overrides_dict"].get(key)
             row[key] = value if value is not None else _lookup(info["config"], key)

@@ -5,6 +5,14 @@
 - Aggregates: returns normalised per task (DMC returns lie in [0, 1000]), then the interquartile mean (IQM)
   over all runs × tasks, with a *stratified* bootstrap CI: runs are resampled with replacement within each
   task, so every resample keeps the task mix.
+- Probability of improvement P(X > Y): per task the probability that a run of X scores higher than a run of
+  Y (Mann-Whitney U / (n_x n_y)), averaged over tasks, with a stratified bootstrap CI.
+
+The aggregate metrics are rliable's (Agarwal et al.'s library, the `analysis` extra:
+`pip install 'btrl[analysis]'`): `rliable.metrics.aggregate_iqm`, `aggregate_mean`, `aggregate_median` and
+`probability_of_improvement`. The bootstrap is btrl's: rliable's own (`rliable.library`) imports `arch`,
+and rliable 1.2 allows only arch < 8, whose 7.2 fails to import with pandas 3. Ours resamples runs within
+each task as rliable's StratifiedBootstrap does, and also takes tasks with different numbers of runs.
 
 Every function takes a `seed` and builds its own `numpy.random.Generator`, so results are reproducible.
 """
@@ -40,15 +48,31 @@ def iqm(x: np.ndarray, axis: int | None = None) -> np.ndarray | float:
     return x[..., cut:n - cut].mean(axis=-1)
 
 
-def _mean(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.mean(x, axis=axis)
+def _rliable_metrics():
+    try:
+        from rliable import metrics
+    except ImportError as error:
+        raise ImportError("btrl.analysis's aggregate scores use rliable: pip install 'btrl[analysis]'") from error
+    return metrics
 
 
-def _median(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.median(x, axis=axis)
+def _rows_of(aggregate_fn: Callable[[np.ndarray], float]) -> Callable[..., np.ndarray]:
+    """An rliable aggregate of one (runs × tasks) score matrix, applied to each row of (n_boot, N) resamples."""
+    def per_row(x: np.ndarray, axis: int = -1) -> np.ndarray:
+        x = np.moveaxis(np.asarray(x, dtype=float), axis, -1)
+        flat = x.reshape(-1, x.shape[-1])
+        # IQM, mean and median pool every run × task: one row is one (1 × N) score matrix.
+        return np.array([aggregate_fn(row[None, :]) for row in flat]).reshape(x.shape[:-1])
+    return per_row
 
 
-METRICS: dict[str, Callable[..., np.ndarray]] = {"iqm": iqm, "mean": _mean, "median": _median}
+def _metric(name: str) -> Callable[..., np.ndarray]:
+    metrics = _rliable_metrics()
+    return _rows_of({"iqm": metrics.aggregate_iqm, "mean": metrics.aggregate_mean,
+                     "median": metrics.aggregate_median}[name])
+
+
+METRICS = ("iqm", "mean", "median")
 
 
 # ------------------------------------------------------------------------------------------ bootstraps
@@ -89,7 +113,9 @@ def stratified_bootstrap_ci(scores_by_task: Mapping[str, Sequence[float]], metri
 
     `scores_by_task` maps task → the (normalised) scores of its runs; tasks may have different run counts.
     """
-    fn = METRICS[metric] if isinstance(metric, str) else metric
+    if isinstance(metric, str) and metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; valid: {', '.join(METRICS)} or a function")
+    fn = _metric(metric) if isinstance(metric, str) else metric
     tasks = [np.asarray(v, dtype=float) for _, v in sorted(scores_by_task.items()) if len(v)]
     if not tasks:
         raise ValueError("no scores to aggregate")
@@ -98,6 +124,33 @@ def stratified_bootstrap_ci(scores_by_task: Mapping[str, Sequence[float]], metri
     rng = np.random.default_rng(seed)
     resampled = np.concatenate([s[rng.integers(len(s), size=(n_boot, len(s)))] for s in tasks], axis=1)
     boot = fn(resampled, axis=-1)  # (n_boot,)
+    alpha = (1.0 - ci) / 2.0
+    low, high = np.quantile(boot, [alpha, 1.0 - alpha])
+    return point, float(low), float(high)
+
+
+def probability_of_improvement(x_by_task: Mapping[str, Sequence[float]], y_by_task: Mapping[str, Sequence[float]],
+                               n_boot: int = N_BOOT, ci: float = 0.95,
+                               seed: int = 0) -> tuple[float, float, float]:
+    """P(X > Y) averaged over the tasks both have (rliable's), with a stratified-bootstrap percentile CI.
+
+    Each task's runs of X and of Y are resampled with replacement, separately, in every bootstrap sample.
+    """
+    poi = _rliable_metrics().probability_of_improvement
+    tasks = sorted(set(x_by_task) & set(y_by_task))
+    pairs = [(np.asarray(x_by_task[t], float), np.asarray(y_by_task[t], float)) for t in tasks
+             if len(x_by_task[t]) and len(y_by_task[t])]
+    if not pairs:
+        raise ValueError("no task has scores of both")
+
+    # The point estimate is rliable's (per task, one column each: its matrices need equal run counts).
+    point = float(np.mean([poi(x[:, None], y[:, None]) for x, y in pairs]))
+    rng = np.random.default_rng(seed)
+    boot = np.zeros(n_boot)
+    for x, y in pairs:  # the same statistic, vectorised over resamples: U / (n_x n_y), ties count half
+        bx = x[rng.integers(len(x), size=(n_boot, len(x)))][:, :, None]
+        by = y[rng.integers(len(y), size=(n_boot, len(y)))][:, None, :]
+        boot += ((bx > by) + 0.5 * (bx == by)).mean(axis=(1, 2)) / len(pairs)
     alpha = (1.0 - ci) / 2.0
     low, high = np.quantile(boot, [alpha, 1.0 - alpha])
     return point, float(low), float(high)
@@ -181,3 +234,27 @@ def aggregate(df: pd.DataFrame, by: Sequence[str] = ("objective",), metrics: Seq
             rows.append({**dict(zip(by, key_values)), "metric": metric, "estimate": point, "low": lo,
                          "high": hi, "runs": len(group), "tasks": len(per_task)})
     return pd.DataFrame(rows, columns=by + ["metric", "estimate", "low", "high", "runs", "tasks"])
+
+
+def improvement_probabilities(df: pd.DataFrame, by: Sequence[str] = ("objective",), last: int = 1,
+                              max_step: int | None = None, n_boot: int = N_BOOT, ci: float = 0.95,
+                              seed: int = 0) -> pd.DataFrame:
+    """P(X > Y) on final eval returns for every ordered pair of groups (e.g. objectives), with CIs.
+
+    Rows: `x`, `y` (the groups' labels, `by` values joined by ' / '), `estimate`, `low`, `high`, `tasks`
+    (the tasks both groups have). Returns need no normalisation: the probability compares runs within a task.
+    """
+    finals = final_returns(df, last=last, max_step=max_step)
+    by = list(by)
+    finals = finals.assign(_group=finals[by].astype(str).agg(" / ".join, axis=1))
+    scores = {group: {task: g["return"].to_numpy() for task, g in frame.groupby("task")}
+              for group, frame in finals.groupby("_group", sort=True)}
+    rows = []
+    for x in scores:
+        for y in scores:
+            shared = set(scores[x]) & set(scores[y])
+            if x == y or not shared:
+                continue
+            point, lo, hi = probability_of_improvement(scores[x], scores[y], n_boot=n_boot, ci=ci, seed=seed)
+            rows.append({"x": x, "y": y, "estimate": point, "low": lo, "high": hi, "tasks": len(shared)})
+    return pd.DataFrame(rows, columns=["x", "y", "estimate", "low", "high", "tasks"])
