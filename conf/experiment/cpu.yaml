@@ -1,6 +1,6 @@
 # @package _global_
-# A small model sized for two CPU cores: 50k env steps in 25-35 min on one core (`make learn-check`: cartpole_swingup;
-# its goal of 3x random is not reached yet, see the README).
+# A small model sized for two CPU cores: its 50k env steps take about 30-45 min on one CPU core (the learn check
+# measured 28 and 36 min on cartpole_swingup; its goal of 3x random is not reached yet, see the README).
 defaults:
   - override /model: small
 
