@@ -284,7 +284,7 @@ def plot_improvement(df: pd.DataFrame, last: int = 1, max_step: int | None = Non
         ax.plot([row.estimate] * 2, [i - 0.3, i + 0.3], color="black", lw=1.5)
     ax.axvline(0.5, color="gray", ls=":", lw=1.2)
     ax.set_yticks(range(len(labels)), labels)
-    ax.set_xlim(0, 1)
+    ax.set_xlim(-0.03, 1.03)  # estimates of exactly 0 or 1 stay visible
     ax.set_xlabel("probability of improvement (a run of X beats a run of Y on the same task)")
     ax.grid(axis="x", alpha=0.3)
     fig.suptitle(f"Final eval return, {int(table['tasks'].max())} task(s), {ci:.0%} stratified bootstrap CIs",
