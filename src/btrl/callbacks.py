@@ -84,7 +84,7 @@ class Checkpoint:
         atomic_write_bytes(path, buffer.getvalue())
         trainer.loggers.flush()
         self.last_step = trainer.env_step
-        log.info(f"env step {trainer.env_step}: checkpoint {path} (updates {trainer.update_step})")
+        log.info(f"env step {trainer.env_step}: checkpoint {path} (updates {getattr(trainer, 'update_step', '?')})")
         return path
 
     def on_env_step(self, trainer: Any) -> None:
