@@ -63,9 +63,9 @@ def world_model_losses(wm: torch.nn.Module, batch: dict[str, Tensor]) -> tuple[T
         mean = _decode_nchw(wm.objective.decoder, feat.reshape(B * T, -1)).reshape(obs.shape)
         objective = 0.5 * (obs - mean).pow(2).sum((2, 3, 4)).mean() + _HALF_LOG_2PI * mean[0, 0].numel()
     else:  # CVRL and BTRL: their objectives are MLPs and matmuls with nothing layout-dependent
-        objective, _ = wm.objective.loss(obs, embed, feat)
+        objective, _ = wm.objective.loss(obs, embed, post, prior)
     reward = 0.5 * (batch["reward"] - wm.reward(feat)).pow(2).mean() + _HALF_LOG_2PI
-    kl, _ = wm.rssm.kl_loss(post, prior, wm.free_nats)
+    kl, _ = wm.rssm.kl_loss(post, prior, wm.free_nats, wm.kl_balance, wm.free_nats_mode)
     terms = {"objective": objective, "reward": reward, "kl": kl}
     return sum(wm.scales[k] * v for k, v in terms.items()), post
 

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_all import build_agent  # noqa: E402
 
 from btrl.replay import EpisodeReplay  # noqa: E402
-from btrl.world_model.networks import MLP  # noqa: E402
+from btrl.networks import MLP  # noqa: E402
 
 
 def grad_norms(wm, batch: dict[str, torch.Tensor]) -> dict[str, float]:
@@ -38,9 +38,9 @@ def grad_norms(wm, batch: dict[str, torch.Tensor]) -> dict[str, float]:
     obs = wm.preprocess(batch["obs"])  # (B, T, 3, H, W)
     embed = wm.encoder(obs)  # (B, T, E)
     post, prior = wm.rssm.observe(embed, batch["action"], batch["is_first"])
-    terms = {"objective": wm.objective.loss(obs, embed, post.feat)[0],
+    terms = {"objective": wm.objective.loss(obs, embed, post, prior)[0],
              "reward": 0.5 * (batch["reward"] - wm.reward(post.feat)).pow(2).mean(),
-             "kl (unclamped)": wm.rssm.kl_loss(post, prior, 0.0)[0]}
+             "kl (unclamped)": wm.rssm.kl_loss(post, prior, 0.0, wm.kl_balance, wm.free_nats_mode)[0]}
     scales = dict(wm.scales, **{"kl (unclamped)": wm.scales["kl"]})
     norms = {}
     for name, term in terms.items():

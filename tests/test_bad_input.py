@@ -36,7 +36,7 @@ def write_video(path: Path, frames: int) -> Path:
 
 # ------------------------------------------------------------------------------- names and keys
 @pytest.mark.parametrize("arg, match", [
-    ("objective=btrll", r"unknown objective 'btrll' \(did you mean: btrl\?\); valid: btrl, cvrl, dreamer"),
+    ("objective=btrll", r"unknown objective 'btrll' \(did you mean: btrl, btrl_r2\?\); valid: btrl, btrl_r2, cvrl, dreamer, none, tpc"),
     ("task=cheeta_run", r"unknown task 'cheeta_run' \(did you mean: cheetah_run\?\)"),
     ("model=tinny", r"unknown model 'tinny' \(did you mean: tiny\?\)"),
     ("task.name=cheeta_run", r"unknown task 'cheeta_run' \(did you mean: cheetah_run\?\)"),
@@ -182,7 +182,7 @@ def one_error_line(proc) -> str:
 def test_cli_unknown_objective_makes_no_run_directory(tmp_path):
     line = one_error_line(train("experiment=smoke", "objective=btrll", f"hydra.run.dir={tmp_path / 'run'}",
                                 check=False))
-    assert "did you mean: btrl?" in line
+    assert "did you mean: btrl, btrl_r2?" in line
     assert not (tmp_path / "run").exists()
 
 

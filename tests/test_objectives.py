@@ -21,6 +21,16 @@ from btrl.objectives import (
 from btrl.world_model import WorldModel
 
 
+def _states(feat: torch.Tensor, stoch: int = 3):
+    """(post, prior) whose posterior feature is `feat` (deter ⊕ stoch, stoch = its last `stoch` dims)."""
+    from btrl.world_model.rssm import RSSMState
+
+    deter, z = feat[..., :-stoch], feat[..., -stoch:]
+    post = RSSMState(z, torch.ones_like(z), z, deter)
+    prior = RSSMState(0.5 * z, 2 * torch.ones_like(z), 0.5 * z.detach() + 1, deter)
+    return post, prior
+
+
 def hadamard(n: int) -> torch.Tensor:
     """Sylvester Hadamard matrix (n a power of two): orthogonal ±1 columns."""
     h = torch.ones(1, 1)
@@ -71,7 +81,7 @@ def test_barlow_objective_gradients_reach_both_projectors_and_detach_option() ->
     embed = torch.randn(2, 5, 12, requires_grad=True)
     feat = torch.randn(2, 5, 7, requires_grad=True)
     objective = BarlowTwinsObjective(12, 7, (3, 32, 32), proj_dim=16, proj_units=8)
-    loss, metrics = objective.loss(obs, embed, feat)
+    loss, metrics = objective.loss(obs, embed, *_states(feat))
     loss.backward()
     for proj in (objective.embed_proj, objective.feat_proj):
         assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in proj.parameters())
@@ -80,24 +90,26 @@ def test_barlow_objective_gradients_reach_both_projectors_and_detach_option() ->
 
     embed.grad = None
     detached = BarlowTwinsObjective(12, 7, (3, 32, 32), proj_dim=16, proj_units=8, detach_embed=True)
-    detached.loss(obs, embed, feat)[0].backward()
+    detached.loss(obs, embed, *_states(feat))[0].backward()
     assert embed.grad is None  # the encoder side gets no gradient...
     assert detached.embed_proj[0].weight.grad is not None  # ...but its projector still learns
 
     normalized = BarlowTwinsObjective(12, 7, (3, 32, 32), proj_dim=16, proj_units=8, normalize=True)
     normalized.load_state_dict(objective.state_dict())
-    torch.testing.assert_close(normalized.loss(obs, embed, feat)[0], objective.loss(obs, embed, feat)[0] / 16)
+    torch.testing.assert_close(normalized.loss(obs, embed, *_states(feat))[0],
+                               objective.loss(obs, embed, *_states(feat))[0] / 16)
 
 
 def test_barlow_image_only_when_recording() -> None:
     objective = BarlowTwinsObjective(4, 4, (3, 32, 32), proj_dim=8, proj_units=8)
-    args = (torch.zeros(2, 3, 3, 32, 32), torch.randn(2, 3, 4), torch.randn(2, 3, 4))
+    args = (torch.zeros(2, 3, 3, 32, 32), torch.randn(2, 3, 4), *_states(torch.randn(2, 3, 4)))
     objective.loss(*args)
     assert objective.images() == {}
     with objective.recording():
         objective.loss(*args)
     image = objective.images()["image/objective/cross_correlation"]
-    assert image.shape == (1, 8, 8) and image.min() >= 0 and image.max() <= 1
+    # 8 dims x zoom 4, a gap column and a 3-column colour bar of the same zoom: (3, 32, 32 + 4 + 12)
+    assert image.shape == (3, 32, 48) and image.min() >= 0 and image.max() <= 1
 
 
 @pytest.mark.parametrize("kwargs", [{"weight": -1.0}, {"lambd": -0.1}, {"proj_dim": 0}])

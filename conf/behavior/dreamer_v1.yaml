@@ -14,3 +14,6 @@ mean_scale: 5.0
 # Entropy bonus on the actor (0 = Dreamer v1). A knob against the tanh policy saturating into a constant
 # action (see ActorCritic.sample_entropy); 1e-3 and 1e-2 did not lift experiment=cpu off that plateau.
 actor_entropy: 0.0
+# Keras's Glorot-uniform weights and zero biases on every layer, as Dreamer v1 (a correction; `torch` keeps
+# PyTorch's default initialisation, what btrl used before).
+init: keras

@@ -10,4 +10,6 @@ reward_layers: 2
 min_std: 0.1
 free_nats: 3.0
 kl_scale: 1.0
-reward_scale: 1.0
+reward_scale: 1.0      # DreamerPro scales the reward loss x1000 on natural backgrounds
+kl_balance: null       # null: one KL (Dreamer v1); α: DreamerV2's balance (0.8); dreamerv3: dyn 1.0 / rep 0.1
+free_nats_mode: batch  # batch: clamp the batch-mean KL (v1); step: per time step (DreamerV3); dim: free bits per dim

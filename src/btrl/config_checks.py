@@ -24,14 +24,16 @@ POSITIVE_INTS = [
     "model.cnn_depth", "model.deter", "model.stoch", "model.hidden", "model.reward_units",
     "model.reward_layers", "behavior.horizon", "behavior.actor_units", "behavior.actor_layers",
     "behavior.critic_units", "behavior.critic_layers", "objective.proj_dim", "objective.proj_units",
-    "objective.depth", "objective.dim", "objective.feat_units", "objective.embed_units",
+    "objective.depth", "objective.dim", "objective.feat_units", "objective.embed_units", "objective.code_units",
     "trainer.steps", "trainer.train_every", "trainer.batch_size", "trainer.batch_length",
     "trainer.log_every", "trainer.max_nonfinite", "replay.capacity_frames", "behavior.bins",
 ]
-NON_NEGATIVE_INTS = ["objective.proj_layers", "trainer.prefill", "trainer.pretrain"]
-NON_NEGATIVE = ["objective.weight", "objective.lambd", "model.free_nats", "model.kl_scale",
+NON_NEGATIVE_INTS = ["objective.proj_layers", "objective.warm_up", "trainer.prefill", "trainer.pretrain"]
+NON_NEGATIVE = ["objective.weight", "objective.lambd", "objective.noise", "objective.consistency",
+                "objective.iid_weight", "objective.center_weight", "model.free_nats", "model.kl_scale",
                 "model.reward_scale", "agent.expl_noise", "behavior.actor_entropy", "behavior.slow_critic_reg"]
-POSITIVE = ["agent.model_lr", "agent.actor_lr", "agent.critic_lr", "agent.grad_clip", "trainer.train_ratio",
+POSITIVE = ["objective.eps", "agent.model_lr", "agent.actor_lr", "agent.critic_lr", "agent.grad_clip",
+            "trainer.train_ratio",
             "model.min_std", "behavior.init_std", "behavior.min_std", "behavior.mean_scale", "env.cache_mb",
             "behavior.max_std", "behavior.slow_critic_rate", "behavior.return_floor"]
 UNIT_INTERVAL = ["behavior.gamma", "behavior.lambda_", "behavior.slow_critic_rate", "behavior.return_decay"]

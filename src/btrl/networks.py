@@ -1,4 +1,7 @@
-"""Dreamer v1 networks: the convolutional encoder and decoder, and a plain MLP head."""
+"""Dreamer v1 networks: the convolutional encoder and decoder, a plain MLP, and Keras's initialisation.
+
+Shared by the world model, the objectives and the behaviour learner, so it sits below all three.
+"""
 
 from __future__ import annotations
 
@@ -113,10 +116,10 @@ class ConvDecoder(nn.Module):
 
 
 class MLP(nn.Sequential):
-    """`layers` hidden Dense(units) layers with `act`, then a linear output layer."""
+    """`layers` hidden Dense(units) layers with `act`, then a linear output layer (`out_act`: act on it too)."""
 
     def __init__(self, in_dim: int, out_dim: int, units: int, layers: int,
-                 act: type[nn.Module] = nn.ELU) -> None:
+                 act: type[nn.Module] = nn.ELU, out_act: bool = False) -> None:
         _check_positive(in_dim=in_dim, out_dim=out_dim, units=units)
         if layers < 0:
             raise ConfigError(f"MLP layers must be >= 0, got {layers}")
@@ -126,6 +129,8 @@ class MLP(nn.Sequential):
             modules += [nn.Linear(dim, units), act()]
             dim = units
         modules.append(nn.Linear(dim, out_dim))
+        if out_act:
+            modules.append(act())
         super().__init__(*modules)
         self.in_dim = in_dim
         self.out_dim = out_dim

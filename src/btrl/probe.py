@@ -41,11 +41,13 @@ def held_random_actions(rng: np.random.Generator, action_dim: int, max_hold: int
 
 
 def collect_episodes(env, n: int, policy: str, seed: int, agent: torch.nn.Module | None = None,
-                     device: torch.device | str = "cpu", progress: bool = False) -> list[dict[str, np.ndarray]]:
+                     device: torch.device | str = "cpu", progress: bool = False,
+                     should_stop: Callable[[], bool] = lambda: False) -> list[dict[str, np.ndarray]]:
     """`n` episodes of `env` in the replay's format (with `state`, `video`, `frame`).
 
     policy: 'actor' (the agent's mode, no exploration noise), 'random' (uniform each step) or 'held'.
-    Episode i resets with seed + i, so a set of episodes is the same on every call.
+    Episode i resets with seed + i, so a set of episodes is the same on every call. When `should_stop()`
+    turns true (a stop signal during training) the episodes finished so far are returned.
     """
     from tqdm.auto import tqdm
 
@@ -65,6 +67,8 @@ def collect_episodes(env, n: int, policy: str, seed: int, agent: torch.nn.Module
         state = agent.initial_state(1, device) if agent is not None else None
         done = False
         while not done:
+            if should_stop():
+                return episodes
             if policy == "actor":
                 with torch.no_grad():
                     action_t, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
@@ -196,7 +200,7 @@ class Probe:
     def on_env_step(self, trainer: Any) -> None:
         from btrl.callbacks import crossed
 
-        if crossed(trainer, self.every) and trainer.update_step > 0:
+        if crossed(trainer, self.every) and trainer.update_step > 0 and not trainer.should_stop:
             self.run(trainer)
 
     def run(self, trainer: Any) -> dict[str, float]:
@@ -208,7 +212,10 @@ class Probe:
         if len(train) < self.train_episodes:  # early in training: wait until the replay holds enough
             return {}
         test = collect_episodes(trainer.eval_env, self.episodes, "actor", seed=trainer.env_step,
-                                agent=trainer.agent, device=trainer.device)
+                                agent=trainer.agent, device=trainer.device,
+                                should_stop=lambda: trainer.should_stop)
+        if len(test) < self.episodes:  # stopped by a signal: no probe
+            return {}
         env = trainer.eval_env
         backgrounds = None
         if isinstance(env, NaturalBackground) and "video" in train[0]:

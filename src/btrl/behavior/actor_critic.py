@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from torch.distributions import Independent, Normal, TanhTransform, TransformedDistribution
 
 from btrl.errors import ConfigError
+from btrl.networks import keras_init_
 from btrl.world_model.fast import MaybeCompiled
 from btrl.world_model.rssm import RSSMState
 
@@ -135,8 +136,10 @@ class ActorCritic(nn.Module):
                  lambda_: float = 0.95, actor_units: int = 400, actor_layers: int = 4,
                  critic_units: int = 400, critic_layers: int = 3, init_std: float = 5.0,
                  min_std: float = 1e-4, mean_scale: float = 5.0, actor_entropy: float = 0.0,
-                 compile: bool = False):
+                 init: str = "keras", compile: bool = False):
         super().__init__()
+        if init not in ("keras", "torch"):
+            raise ConfigError(f"behavior.init must be 'keras' or 'torch', got {init!r}")
         if horizon < 1:
             raise ConfigError(f"behavior.horizon must be a positive integer, got {horizon}")
         if not 0.0 <= gamma <= 1.0 or not 0.0 <= lambda_ <= 1.0:
@@ -150,6 +153,11 @@ class ActorCritic(nn.Module):
         self.actor_entropy = actor_entropy
         self.actor = Actor(feat_dim, action_dim, actor_units, actor_layers, init_std, min_std, mean_scale)
         self.critic = Critic(feat_dim, critic_units, critic_layers)
+        if init == "keras":
+            # Dreamer v1 initialises every layer as Keras does (Glorot-uniform, zero biases); PyTorch's default
+            # left the actor's mean varying ~10x less over states at init. init='torch' keeps PyTorch's.
+            self.actor.apply(keras_init_)
+            self.critic.apply(keras_init_)
         self.action_dim = action_dim
         self.compile_steps(compile)
 

@@ -4,14 +4,24 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 from torch import Tensor, nn
 
 from btrl.errors import ConfigError
 
+if TYPE_CHECKING:  # objectives read states, they never build them: no import of the world model package
+    from btrl.world_model.rssm import RSSMState
+
+TARGETS = ("posterior", "prior")
+
 
 class Objective(nn.Module):
-    """A representation loss on (obs, embed, feat); owns its extra networks so they join the model optimizer."""
+    """A representation loss on (obs, embed, post, prior); owns its extra networks (they join the model optimizer).
+
+    post and prior are the RSSM states of every step (B, T, ...): the posterior q(s_t | h_t, o_t) has seen
+    o_t, the prior p(s_t | h_t) has not, so an objective can target either.
+    """
 
     has_decoder: bool = False
 
@@ -29,16 +39,19 @@ class Objective(nn.Module):
         # Set by `recording()` on logging steps: the next loss() keeps what images() needs.
         self.record_images = False
 
-    def _check(self, obs: Tensor, embed: Tensor, feat: Tensor) -> tuple[int, int]:
+    def _check(self, obs: Tensor, embed: Tensor, post: RSSMState, prior: RSSMState) -> tuple[int, int]:
         """Assert the shared input shapes and return (B, T)."""
         B, T = obs.shape[:2]
         assert obs.shape == (B, T, *self.obs_shape), obs.shape
         assert embed.shape == (B, T, self.embed_dim), embed.shape
-        assert feat.shape == (B, T, self.feat_dim), feat.shape
+        for state in (post, prior):
+            assert tuple(state.shape) == (B, T), state.shape
+            assert state.deter.shape[-1] + state.stoch.shape[-1] == self.feat_dim, state.deter.shape
         return B, T
 
-    def loss(self, obs: Tensor, embed: Tensor, feat: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """obs (B, T, C, H, W) in [-0.5, 0.5], embed (B, T, E), feat (B, T, F) -> (loss, metrics)."""
+    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
+             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+        """obs (B, T, C, H, W) in [-0.5, 0.5], embed (B, T, E), post/prior states (B, T, ...) -> (loss, metrics)."""
         raise NotImplementedError
 
     def decode(self, feat: Tensor) -> Tensor:
@@ -57,3 +70,24 @@ class Objective(nn.Module):
             yield
         finally:
             self.record_images = previous
+
+
+def check_target(target: str) -> str:
+    """'posterior' or 'prior', else ConfigError."""
+    if target not in TARGETS:
+        raise ConfigError(f"objective.target must be one of {', '.join(TARGETS)}, got {target!r}")
+    return target
+
+
+class NoObjective(Objective):
+    """`objective=none`: no representation loss, the latent is shaped by reward + KL alone (the control)."""
+
+    def __init__(self, embed_dim: int, feat_dim: int, obs_shape: tuple[int, int, int], *,
+                 weight: float = 0.0) -> None:
+        super().__init__(embed_dim, feat_dim, obs_shape, weight=weight)
+
+    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
+             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+        """A zero that keeps the loss dict's keys (and the graph's dtype) as the other objectives do."""
+        self._check(obs, embed, post, prior)
+        return embed.new_zeros(()), {}

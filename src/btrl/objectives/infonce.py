@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor
 
-from btrl.objectives.base import Objective
-from btrl.world_model.networks import MLP
+from btrl.networks import MLP
+from btrl.objectives.base import Objective, check_target
+
+if TYPE_CHECKING:
+    from btrl.world_model.rssm import RSSMState
 
 
 def info_nce_loss(scores: Tensor) -> Tensor:
@@ -19,15 +24,21 @@ class InfoNCEObjective(Objective):
     """Score f(s, o) = g(feat) · h(embed); every other (B·T) observation of the batch is a negative."""
 
     def __init__(self, embed_dim: int, feat_dim: int, obs_shape: tuple[int, int, int], *,
-                 weight: float = 1.0, dim: int = 200, feat_units: int = 200, embed_units: int = 400) -> None:
+                 weight: float = 1.0, dim: int = 200, feat_units: int = 200, embed_units: int = 400,
+                 head_activation: bool = True, target: str = "posterior") -> None:
         super().__init__(embed_dim, feat_dim, obs_shape, weight=weight)
-        # CVRL's critic: feat -> Dense(200) -> Dense(200), embed -> Dense(400) -> Dense(200), ELU between.
-        self.feat_net = MLP(feat_dim, dim, feat_units, 1)
-        self.embed_net = MLP(embed_dim, dim, embed_units, 1)
+        # CVRL's critic: feat -> Dense(200) -> Dense(200), embed -> Dense(400) -> Dense(200), ELU after every
+        # layer, the last included (`obs_enc2`, `state_merge2` in CVRL's models.py); head_activation=False
+        # ends both heads with a linear layer (btrl before this correction).
+        self.feat_net = MLP(feat_dim, dim, feat_units, 1, out_act=head_activation)
+        self.embed_net = MLP(embed_dim, dim, embed_units, 1, out_act=head_activation)
+        self.target = check_target(target)
 
-    def loss(self, obs: Tensor, embed: Tensor, feat: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
+             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
         """InfoNCE over all B·T pairs; metrics: objective/accuracy (positive scored highest in its row)."""
-        self._check(obs, embed, feat)
+        self._check(obs, embed, post, prior)
+        feat = (post if self.target == "posterior" else prior).feat  # (B, T, F)
         f = self.feat_net(feat.flatten(0, 1))  # (N, dim)
         e = self.embed_net(embed.flatten(0, 1))  # (N, dim)
         scores = f @ e.T  # (N, N): row i scores state i against every observation

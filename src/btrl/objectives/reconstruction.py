@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
+from btrl.networks import ConvDecoder
 from btrl.objectives.base import Objective
-from btrl.world_model.networks import ConvDecoder
+
+if TYPE_CHECKING:
+    from btrl.world_model.rssm import RSSMState
 
 
 class ReconstructionObjective(Objective):
@@ -29,10 +33,11 @@ class ReconstructionObjective(Objective):
         """Mean image (..., C, H, W) in about [-0.5, 0.5]."""
         return self.decoder(feat)
 
-    def loss(self, obs: Tensor, embed: Tensor, feat: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """Pixel negative log-likelihood; metrics: objective/mse (per pixel)."""
-        self._check(obs, embed, feat)
-        mean = self.decoder(feat)  # (B, T, C, H, W)
+    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
+             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+        """Pixel negative log-likelihood of the posterior feature's image; metrics: objective/mse (per pixel)."""
+        self._check(obs, embed, post, prior)
+        mean = self.decoder(post.feat)  # (B, T, C, H, W)
         sq = (obs - mean).pow(2).sum((2, 3, 4))  # (B, T); sum, not flatten: no copy of channels_last images
         nll = 0.5 * sq.mean() + 0.5 * math.log(2 * math.pi) * mean[0, 0].numel()
         if self.record_images:

@@ -65,9 +65,47 @@ class RSSMState:
 
 def gaussian_kl(post: RSSMState, prior: RSSMState) -> Tensor:
     """KL(post || prior) of diagonal Gaussians, summed over the stochastic dims: (...,)."""
+    return gaussian_kl_dims(post, prior).sum(-1)
+
+
+def gaussian_kl_dims(post: RSSMState, prior: RSSMState) -> Tensor:
+    """KL(post || prior) of diagonal Gaussians per stochastic dim: (..., S)."""
     var_ratio = (post.std / prior.std).pow(2)
     mahalanobis = ((post.mean - prior.mean) / prior.std).pow(2)
-    return 0.5 * (var_ratio + mahalanobis - 1 - var_ratio.log()).sum(-1)
+    return 0.5 * (var_ratio + mahalanobis - 1 - var_ratio.log())
+
+
+FREE_NATS_MODES = ("batch", "step", "dim")
+
+
+def free_nats_kl(kl_dims: Tensor, free_nats: float, mode: str = "batch") -> Tensor:
+    """The KL term under free nats, from per-dim KLs (..., S); 0 free nats is the plain mean KL in every mode.
+
+    batch: max(mean KL, free_nats), the clamp on the batch mean (Dreamer v1, v2).
+    step:  mean of max(KL_t, free_nats), a clamp per time step of each sequence (DreamerV3).
+    dim:   Σ_j max(mean KL_j, free_nats / S), free bits per latent dimension (Kingma et al. 2016).
+    """
+    if mode == "batch":
+        return kl_dims.sum(-1).mean().clamp(min=free_nats)
+    if mode == "step":
+        return kl_dims.sum(-1).clamp(min=free_nats).mean()
+    if mode == "dim":
+        per_dim = kl_dims.reshape(-1, kl_dims.shape[-1]).mean(0)  # (S,)
+        return per_dim.clamp(min=free_nats / kl_dims.shape[-1]).sum()
+    raise ConfigError(f"model.free_nats_mode must be one of {', '.join(FREE_NATS_MODES)}, got {mode!r}")
+
+
+def kl_weights(balance: float | str | None) -> tuple[float, float] | None:
+    """(dyn, rep) weights of a KL balance: None (Dreamer v1: one KL, no split), α (DreamerV2: α, 1 - α) or
+    'dreamerv3' (1.0, 0.1). dyn pulls the prior towards the (fixed) posterior, rep the posterior towards the
+    (fixed) prior."""
+    if balance is None:
+        return None
+    if balance == "dreamerv3":
+        return 1.0, 0.1
+    if isinstance(balance, str) or not 0 <= balance <= 1:
+        raise ConfigError(f"model.kl_balance must be null, a number in [0, 1] or 'dreamerv3', got {balance!r}")
+    return float(balance), 1.0 - float(balance)
 
 
 class RSSM(nn.Module):
@@ -230,7 +268,19 @@ class RSSM(nn.Module):
             action_seq = start.deter.new_zeros(0, start.shape[0], self.action_dim)
         return RSSMState.stack(states, 0), action_seq
 
-    def kl_loss(self, post: RSSMState, prior: RSSMState, free_nats: float) -> tuple[Tensor, Tensor]:
-        """(max(mean KL, free_nats), mean KL) as Dreamer v1: the clamp is on the batch mean, not per step."""
-        kl = gaussian_kl(post, prior).mean()
-        return kl.clamp(min=free_nats), kl
+    def kl_loss(self, post: RSSMState, prior: RSSMState, free_nats: float, balance: float | str | None = None,
+                mode: str = "batch") -> tuple[Tensor, Tensor]:
+        """(KL term, mean KL). Defaults: Dreamer v1's max(mean KL, free_nats), the clamp on the batch mean.
+
+        balance (see `kl_weights`): the term is dyn·free(KL(sg(post) || prior)) + rep·free(KL(post || sg(prior))),
+        with the free nats of `mode` (see `free_nats_kl`) applied to each part.
+        """
+        kl_dims = gaussian_kl_dims(post, prior)  # (B, T, S)
+        kl = kl_dims.sum(-1).mean()
+        weights = kl_weights(balance)
+        if weights is None:
+            return free_nats_kl(kl_dims, free_nats, mode), kl
+        dyn_w, rep_w = weights
+        dyn = free_nats_kl(gaussian_kl_dims(post.detach(), prior), free_nats, mode)
+        rep = free_nats_kl(gaussian_kl_dims(post, prior.detach()), free_nats, mode)
+        return dyn_w * dyn + rep_w * rep, kl

@@ -11,8 +11,8 @@ from torch import Tensor, nn
 from btrl.errors import ConfigError
 from btrl.objectives.base import Objective
 from btrl.objectives.diagnostics import collapse_metrics
-from btrl.world_model.networks import MLP, ConvEncoder, keras_init_
-from btrl.world_model.rssm import RSSM, RSSMState
+from btrl.networks import MLP, ConvEncoder, keras_init_
+from btrl.world_model.rssm import FREE_NATS_MODES, RSSM, RSSMState, kl_weights
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -34,7 +34,8 @@ class WorldModel(nn.Module):
     def __init__(self, obs_shape: tuple[int, int, int], action_dim: int, objective: Callable[..., Objective],
                  cnn_depth: int = 32, deter: int = 200, stoch: int = 30, hidden: int = 200,
                  reward_units: int = 400, reward_layers: int = 2, min_std: float = 0.1,
-                 free_nats: float = 3.0, kl_scale: float = 1.0, reward_scale: float = 1.0) -> None:
+                 free_nats: float = 3.0, kl_scale: float = 1.0, reward_scale: float = 1.0,
+                 kl_balance: float | str | None = None, free_nats_mode: str = "batch") -> None:
         super().__init__()
         self.obs_shape = _channels_first(tuple(obs_shape))  # (3, H, W)
         _, height, width = self.obs_shape
@@ -43,6 +44,11 @@ class WorldModel(nn.Module):
         for name, value in {"free_nats": free_nats, "kl_scale": kl_scale, "reward_scale": reward_scale}.items():
             if value < 0:
                 raise ConfigError(f"WorldModel {name} must be >= 0, got {value}")
+        kl_weights(kl_balance)  # ConfigError for a bad value, before anything is built
+        if free_nats_mode not in FREE_NATS_MODES:
+            raise ConfigError(f"model.free_nats_mode must be one of {', '.join(FREE_NATS_MODES)}, "
+                              f"got {free_nats_mode!r}")
+        self.kl_balance, self.free_nats_mode = kl_balance, free_nats_mode
         self.encoder = ConvEncoder(cnn_depth, in_channels=3, size=height)
         self.rssm = RSSM(action_dim, self.encoder.out_dim, deter=deter, stoch=stoch, hidden=hidden,
                          min_std=min_std)
@@ -87,10 +93,10 @@ class WorldModel(nn.Module):
         post, prior = self.rssm.observe(embed, batch["action"], batch["is_first"])
         feat = post.feat  # (B, T, F)
         with self.objective.recording(diagnostics):
-            objective_loss, objective_metrics = self.objective.loss(obs, embed, feat)
+            objective_loss, objective_metrics = self.objective.loss(obs, embed, post, prior)
         reward_pred = self.reward(feat)  # (B, T)
         reward_loss = 0.5 * (batch["reward"] - reward_pred).pow(2).mean() + _HALF_LOG_2PI
-        kl_loss, kl = self.rssm.kl_loss(post, prior, self.free_nats)
+        kl_loss, kl = self.rssm.kl_loss(post, prior, self.free_nats, self.kl_balance, self.free_nats_mode)
 
         terms = {"objective": objective_loss, "reward": reward_loss, "kl": kl_loss}
         assert terms.keys() == self.scales.keys(), (terms.keys(), self.scales.keys())
