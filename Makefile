@@ -7,7 +7,7 @@ TORCH_VERSION ?= 2.13.0
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install system-deps test test-fast lint train preview bench bench-env bench-model bench-update learn-check clean
+.PHONY: install system-deps test test-fast lint train preview bench bench-env bench-model bench-update bench-repr learn-check clean
 
 install: system-deps $(VENV)/.installed
 
@@ -55,6 +55,10 @@ bench-env:
 
 bench-model:
 	$(PY) benchmarks/bench_model.py
+
+# The representation benchmark: linear probes of the latent state (README, measuring representations).
+bench-repr:
+	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_repr.py $(ARGS)
 
 learn-check:
 	$(PY) benchmarks/learn_check.py

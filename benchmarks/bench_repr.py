@@ -39,6 +39,16 @@ RESULTS = ROOT / "benchmarks" / "repr_results.json"
 FIGURE = ROOT / "figures" / "representation.png"
 CONF = ROOT / "conf"
 DEFAULT_VARIANTS = ("dreamer", "cvrl", "btrl")
+DIVERGED_LOSS = 1e8  # mean world-model loss of the last 20 updates above this (or non-finite): diverged
+
+
+def _run_key(item: dict | tuple) -> tuple:
+    """What identifies one training run, from a result row or a job tuple."""
+    if isinstance(item, dict):
+        return (item["variant"], tuple(item["overrides"]), item["task"], item["background"], item["seed"],
+                item["updates"])
+    label, overrides, task, background, seed, _, args = item
+    return (label, tuple(overrides), task, background, seed, args.updates)
 
 
 def parse_variant(spec: str) -> tuple[str, list[str]]:
@@ -197,15 +207,21 @@ def table(rows: list[dict]) -> str:
         s = summary.get((v, t, b, g))
         return "–" if s is None else f"{s['mean']:.2f} ({s['min']:.2f}–{s['max']:.2f})"
 
+    def diverged(v, t, b):
+        # A run whose world-model loss overflowed or blew up (its probes then read a broken latent).
+        runs = {(r["seed"], r["final_loss"]) for r in rows if (r["variant"], r["task"], r["background"]) == (v, t, b)}
+        return f"{sum(1 for _, loss in runs if not loss < DIVERGED_LOSS)}/{len(runs)}" if runs else "–"
+
     lines = ["| variant | task | state R² clean | state R² natural | state@15 R² clean | state@15 R² natural "
-             "| reward R² clean | reward R² natural | leakage R² (background) |", "|" + "---|" * 9]
+             "| reward R² clean | reward R² natural | leakage R² (background) | diverged runs clean, natural |",
+             "|" + "---|" * 10]
     for t in tasks:
         for v in variants:
             nat = natural[0] if natural else "builtin"
             lines.append(f"| {v} | {t} | {cell(v, t, 'none', 'state')} | {cell(v, t, nat, 'state')} | "
                          f"{cell(v, t, 'none', 'state@15')} | {cell(v, t, nat, 'state@15')} | "
                          f"{cell(v, t, 'none', 'reward')} | {cell(v, t, nat, 'reward')} | "
-                         f"{cell(v, t, nat, 'background')} |")
+                         f"{cell(v, t, nat, 'background')} | {diverged(v, t, 'none')}, {diverged(v, t, nat)} |")
     return "\n".join(lines)
 
 
@@ -281,6 +297,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--figure", type=Path, default=FIGURE)
     parser.add_argument("--append", action="store_true", help="keep the rows of --out not recomputed now")
+    parser.add_argument("--report-only", action="store_true",
+                        help="write the report from the runs already in <out>.partial.jsonl; train nothing")
     parser.add_argument("--quick", action="store_true", help="tiny model and dataset, a few updates (tests)")
     args = parser.parse_args(argv)
     if args.quick:
@@ -298,8 +316,23 @@ def main(argv: list[str] | None = None) -> None:
         data_seconds = time.perf_counter() - start
         jobs = [(label, overrides, t, b, s, str(datasets[t, b]), args) for t in args.tasks for b in args.backgrounds
                 for s in args.seeds for label, overrides in variants]
-        print(f"{len(jobs)} runs of {args.updates} updates", flush=True)
-        rows = [r for job_rows in pool.imap_unordered(run_one, jobs) for r in job_rows]
+        # Every finished run's rows go to <out>.partial.jsonl at once: an interrupted benchmark, run again with
+        # the same arguments, skips the runs it has (same variant, overrides, task, background, seed, updates).
+        partial = args.out.with_suffix(".partial.jsonl")
+        rows = [json.loads(line) for line in partial.read_text().splitlines()] if partial.exists() else []
+        have = {_run_key(r) for r in rows}
+        todo = [job for job in jobs if _run_key(job) not in have]
+        print(f"{len(jobs)} runs of {args.updates} updates ({len(jobs) - len(todo)} already in {partial.name})",
+              flush=True)
+        wanted = {_run_key(job) for job in jobs}
+        rows = [r for r in rows if _run_key(r) in wanted]
+        if args.report_only:  # what the partial file has, without training the rest
+            todo = []
+        with partial.open("a") as log:
+            for job_rows in pool.imap_unordered(run_one, todo):
+                log.write("".join(json.dumps(r) + "\n" for r in job_rows))
+                log.flush()
+                rows += job_rows
     keys = {(r["variant"], r["task"], r["background"], r["seed"]) for r in rows}
     previous = []
     if args.append and args.out.exists():
@@ -314,6 +347,8 @@ def main(argv: list[str] | None = None) -> None:
               "summary": summarize(all_rows), "rows": all_rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n")
+    if not args.report_only:  # every run is in the report now
+        args.out.with_suffix(".partial.jsonl").unlink()
     plot(all_rows, args.figure)
     print(table(all_rows))
     print()

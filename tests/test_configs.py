@@ -272,3 +272,14 @@ def test_btrl_slurm_launcher_renders_the_sbatch_script(tmp_path, monkeypatch):
                  "export OMP_NUM_THREADS=6"):
         assert line in script, (line, script)
     assert captured["executor"]._executor.parameters.get("array_parallelism", 64) == 64
+
+
+def test_recommended_runs_paper_mains_grid_with_the_recommended_objective():
+    jobs = sweep_jobs("experiment=recommended")
+    assert len(jobs) == len(TASKS) * len(SEEDS)
+    assert {job_values(job)["task"] for job in jobs} == set(TASKS)
+    cfg = compose_cfg(*jobs[0])
+    validate(cfg)
+    assert cfg.objective._target_.endswith("BarlowTwinsObjective") and cfg.objective.form == "r2"
+    assert cfg.background == compose_cfg("experiment=paper_main").background
+    assert cfg.trainer.steps == compose_cfg("experiment=paper_main").trainer.steps

@@ -120,3 +120,4 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
         assert (variant, "builtin", "background") in keys and (variant, "none", "background") not in keys
     assert figure.stat().st_size > 10_000
     assert "| dreamer | cartpole_swingup |" in proc.stdout
+    assert not out.with_suffix(".partial.jsonl").exists()  # merged into the report

@@ -109,3 +109,10 @@ def test_latent_features_align_the_open_loop_prior_with_its_target_step():
     np.testing.assert_allclose(feats["prior@3"][0][t - 3], state.feat[0].numpy(), rtol=1e-5, atol=1e-6)
     # Mean-path filtering: the features are the same on a second call.
     np.testing.assert_array_equal(latent_features(wm, [ep], horizons=())["posterior"][0], feats["posterior"][0])
+
+
+def test_non_finite_features_are_reported_not_raised():
+    x = np.ones((20, 3))
+    x[4, 1] = np.inf
+    result = linear_probe(x, np.arange(20.0), np.ones((10, 3)), np.arange(10.0))
+    assert result["r2_mean"] is None and result["error"] == "non-finite features" and result["r2"] == [None]

@@ -67,6 +67,12 @@ def linear_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, t
     if len(train_x) != len(train_y) or len(test_x) != len(test_y) or train_y.shape[1] != test_y.shape[1]:
         raise ValueError(f"features and targets disagree: x {train_x.shape}/{test_x.shape}, "
                          f"y {train_y.shape}/{test_y.shape}")
+    if not (np.isfinite(train_x).all() and np.isfinite(test_x).all()):
+        # A diverged world model (e.g. overflowing state means): nothing to score, but the benchmark goes on.
+        dims = train_y.shape[1]
+        return {"r2": [None] * dims, "r2_mean": None, "skipped": list(range(dims)), "alpha": float("nan"),
+                "n_train": len(train_x), "n_test": len(test_x), "target_std": [float(v) for v in test_y.std(0)],
+                "error": "non-finite features"}
     scaler = StandardScaler().fit(train_x)
     y_mean, y_std = train_y.mean(0), train_y.std(0)
     y_std = np.where(y_std > 0, y_std, 1.0)
