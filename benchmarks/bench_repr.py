@@ -249,7 +249,7 @@ def plot(rows: list[dict], path: Path) -> None:
     summary = {(s["variant"], s["task"], s["background"], s["target"]): s for s in summarize(rows)}
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     tasks = list(dict.fromkeys(r["task"] for r in rows))
-    backgrounds = list(dict.fromkeys(r["background"] for r in rows))
+    backgrounds = sorted(dict.fromkeys(r["background"] for r in rows), key=lambda b: b != "none")  # clean first
     panels = [("state", "state R² (posterior)"), ("state@15", "state R² (prior, 15 steps open-loop)"),
               ("background", "background leakage R²")]
     fig, axes = plt.subplots(len(tasks), 3, figsize=(13, 3.2 * len(tasks)), squeeze=False)
@@ -266,10 +266,10 @@ def plot(rows: list[dict], path: Path) -> None:
                 label = "clean" if b == "none" else f"natural ({b})"
                 ax.bar(x + (k - (len(shown) - 1) / 2) * width, mean, width, yerr=err, capsize=3, label=label,
                        color="tab:blue" if b == "none" else "tab:orange")
-            ax.set_xticks(x, variants, rotation=20)
+            ax.set_xticks(x, variants, rotation=40, ha="right", fontsize=8)
             ax.axhline(0, color="k", lw=0.5)
-            ax.set_ylim(min(-0.2, np.nanmin([s["min"] for s in summary.values()] + [0])) if target == "background"
-                        else -0.2, 1.0)
+            low = min([s["min"] for (v, t, b, g), s in summary.items() if t == task and g == target] + [0])
+            ax.set_ylim(min(-0.2, low - 0.05), 1.0)
             ax.set_title(f"{task}: {title}", fontsize=9)
             if i == 0 and j < 2:
                 ax.legend(fontsize=7)
