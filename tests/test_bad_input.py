@@ -36,7 +36,8 @@ def write_video(path: Path, frames: int) -> Path:
 
 # ------------------------------------------------------------------------------- names and keys
 @pytest.mark.parametrize("arg, match", [
-    ("objective=btrll", r"unknown objective 'btrll' \(did you mean: btrl, btrl_r2\?\); valid: btrl, btrl_r2, cvrl, dreamer, none, tpc"),
+    ("objective=btrll", r"unknown objective 'btrll' \(did you mean: btrl, btrl_r2\?\); "
+                        r"valid: btrl, btrl_r2, cvrl, dreamer, none, tpc"),
     ("task=cheeta_run", r"unknown task 'cheeta_run' \(did you mean: cheetah_run\?\)"),
     ("model=tinny", r"unknown model 'tinny' \(did you mean: tiny\?\)"),
     ("task.name=cheeta_run", r"unknown task 'cheeta_run' \(did you mean: cheetah_run\?\)"),

@@ -53,7 +53,8 @@ def test_frozen_restores_requires_grad():
     assert net.weight.requires_grad and not net.bias.requires_grad
 
 
-def _tiny_agent(**behavior_kwargs):
+def _tiny_agent(behavior_cls=None, **behavior_kwargs):
+    """Tiny world model + behaviour (`behavior_cls`, default ActorCritic); shared with test_behavior_v3."""
     from btrl.agent import Agent
     from btrl.objectives.barlow import BarlowTwinsObjective
     from btrl.world_model import WorldModel
@@ -62,8 +63,8 @@ def _tiny_agent(**behavior_kwargs):
     objective = functools.partial(BarlowTwinsObjective, proj_dim=16)
     world_model = WorldModel(obs_shape=(3, 64, 64), action_dim=2, objective=objective, cnn_depth=4,
                              deter=16, stoch=8, hidden=16, reward_units=16)
-    behavior = ActorCritic(world_model.rssm.feat_dim, 2, horizon=4, actor_units=16, actor_layers=2,
-                           critic_units=16, critic_layers=2, **behavior_kwargs)
+    behavior = (behavior_cls or ActorCritic)(world_model.rssm.feat_dim, 2, horizon=4, actor_units=16,
+                                             actor_layers=2, critic_units=16, critic_layers=2, **behavior_kwargs)
     return Agent(world_model, behavior)
 
 

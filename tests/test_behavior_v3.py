@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import math
 
 import numpy as np
@@ -14,6 +13,8 @@ from torch import nn
 from btrl.behavior import DreamerV3Behavior, PercentileNormalizer, TwoHotCritic, symexp, symlog, two_hot
 from btrl.errors import ConfigError
 from btrl.world_model.rssm import RSSMState
+from test_behavior import _batch  # noqa: F401  (one tiny batch and agent for both behaviours)
+from test_behavior import _tiny_agent as tiny_agent
 
 
 # ---------------------------------------------------------------------------------- return normaliser
@@ -102,24 +103,7 @@ def test_critic_trained_on_a_target_predicts_it():
 
 # ------------------------------------------------------------------------------------ in the agent
 def _tiny_agent(**behavior_kwargs):
-    from btrl.agent import Agent
-    from btrl.objectives.barlow import BarlowTwinsObjective
-    from btrl.world_model import WorldModel
-
-    torch.manual_seed(0)
-    objective = functools.partial(BarlowTwinsObjective, proj_dim=16)
-    world_model = WorldModel(obs_shape=(3, 64, 64), action_dim=2, objective=objective, cnn_depth=4,
-                             deter=16, stoch=8, hidden=16, reward_units=16)
-    behavior = DreamerV3Behavior(world_model.rssm.feat_dim, 2, horizon=4, actor_units=16, actor_layers=2,
-                                 critic_units=16, critic_layers=2, **behavior_kwargs)
-    return Agent(world_model, behavior)
-
-
-def _batch(b=3, t=6):
-    g = torch.Generator().manual_seed(1)
-    return {"obs": torch.randint(0, 255, (b, t, 64, 64, 3), dtype=torch.uint8, generator=g),
-            "action": torch.rand(b, t, 2, generator=g) * 2 - 1, "reward": torch.rand(b, t, generator=g),
-            "is_first": torch.zeros(b, t, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)}
+    return tiny_agent(DreamerV3Behavior, **behavior_kwargs)
 
 
 @pytest.mark.parametrize("actor_grad", ["reinforce", "backprop"])

@@ -6,6 +6,7 @@ What `btrl-probe` and `btrl-eval` share: a run directory is `.hydra/config.yaml`
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,8 +51,8 @@ def env_kwargs_of(cfg: DictConfig) -> dict[str, Any]:
                 grayscale=cfg.background.grayscale, **OmegaConf.to_container(cfg.env, resolve=True))
 
 
-def build_agent(cfg: DictConfig, action_dim: int) -> torch.nn.Module:
-    """The agent of a config with fresh weights (world model, objective, behaviour)."""
+def build_agent(cfg: DictConfig, action_dim: int, instantiate: Callable = instantiate) -> torch.nn.Module:
+    """The agent of a config with fresh weights (world model, objective, behaviour); train.py builds it so too."""
     size = cfg.env.size
     world_model = instantiate(cfg.model)(obs_shape=(3, size, size), action_dim=action_dim,
                                          objective=instantiate(cfg.objective))

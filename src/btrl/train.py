@@ -75,8 +75,9 @@ def build(cfg: DictConfig, run_dir: Path, label: str | None = None):
     from btrl.loggers import JsonlLogger, Loggers, TensorBoardLogger
     from btrl.replay import EpisodeReplay
 
-    env_kwargs = dict(task=cfg.task.name, background=cfg.background.source, mask=cfg.background.mask,
-                      grayscale=cfg.background.grayscale, **cfg.env)
+    from btrl.restore import build_agent, env_kwargs_of
+
+    env_kwargs = env_kwargs_of(cfg)
 
     # The parts that need no simulator first, so their bad input fails before an EGL context exists.
     callbacks = [_instantiate(c) for c in cfg.callbacks.values() if c is not None]
@@ -88,11 +89,7 @@ def build(cfg: DictConfig, run_dir: Path, label: str | None = None):
         envs.append(make_env(split="eval", seed=cfg.seed + 10_000, **env_kwargs))
         train_env, eval_env = envs
         action_dim = int(train_env.single_action_space.shape[0])
-        size = cfg.env.size
-        world_model = _instantiate(cfg.model)(obs_shape=(3, size, size), action_dim=action_dim,
-                                             objective=_instantiate(cfg.objective))
-        behavior = _instantiate(cfg.behavior)(feat_dim=world_model.rssm.feat_dim, action_dim=action_dim)
-        agent = _instantiate(cfg.agent)(world_model=world_model, behavior=behavior)
+        agent = build_agent(cfg, action_dim, instantiate=_instantiate)
         replay = EpisodeReplay(run_dir / "episodes", capacity_frames=cfg.replay.capacity_frames, seed=cfg.seed)
         replay.load()
         checkpoint = load_checkpoint(run_dir) if cfg.resume else None
