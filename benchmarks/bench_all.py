@@ -3,7 +3,11 @@
 (a) btrl's full update (world model + actor + critic: forward, one backward, clipping, Adam) for each objective,
 (b) the plain update of benchmarks/plain_update.py with the Dreamer objective, the baseline of every update/*
     ratio, (c) env frames/s clean vs natural background (bench_env.run), (d) wall time per 1000 env steps of
-    an experiment=smoke run, split into collect / update / log.
+    an experiment=smoke run, split into collect / update / log, (e) `--parts cpu_update`: the update at
+    experiment=cpu sizes (model=small, its actor and critic, 16 x 32, cartpole's one action), float32 and bf16,
+    1 and 2 threads, each against the plain update of the same sizes and threads: rows update/cpu/<variant>/<n>t,
+    (f) `--parts run_cpu`: a real experiment=cpu run of 10k env steps (5k prefill + 250 updates), its wall time
+    split into collect / update / evaluate / log / other: rows run/cpu_10k/<phase> (`--run-repeats` runs).
 
 Updates are timed round-robin (each repeat times every variant once), so load from other processes on a
 shared CPU hits all variants alike. A variant is `objective[:precision][:compile]`, e.g. `btrl:bf16:compile`;
@@ -55,7 +59,7 @@ def _variant_update(variant: str, args: argparse.Namespace, data: dict) -> tuple
     agent = build_agent(objective, args.size, args.image, args.action_dim, args.behavior,
                         compile="compile" in parts)
     if parts[0] == "plain":
-        agent, losses_fn = plain_update.plain_copy(agent), plain_update.plain_losses
+        agent, losses_fn = plain_update.plain_copy(agent), None  # plain losses, plain Adam
     else:
         def losses_fn(a, b):
             # As Trainer.update with trainer.precision: autocast around training_step only.
@@ -72,8 +76,8 @@ def _variant_update(variant: str, args: argparse.Namespace, data: dict) -> tuple
     return timed, time.perf_counter() - start
 
 
-def update_rows(args: argparse.Namespace) -> list[dict]:
-    """Rows update/<variant> in s/update, ratios to update/plain."""
+def update_rows(args: argparse.Namespace, prefix: str = "update/", suffix: str = "") -> list[dict]:
+    """Rows <prefix><variant><suffix> in s/update, ratios to <prefix>plain<suffix>."""
     torch.set_num_threads(args.threads)
     data = {k: v.to(args.device) for k, v in fake_batch(args.batch, args.length, args.image,
                                                         args.action_dim).items()}
@@ -94,8 +98,8 @@ def update_rows(args: argparse.Namespace) -> list[dict]:
               file=sys.stderr, flush=True)
     rows = []
     for variant, samples in times.items():
-        name = "update/" + variant.replace(":", "/")
-        base = None if variant == "plain" else "update/plain"
+        name = prefix + variant.replace(":", "/") + suffix
+        base = None if variant == "plain" else f"{prefix}plain{suffix}"
         r = row(name, samples, "s/update", base, times.get("plain") if base else None)
         r["updates_per_s"] = 1 / r["median"]
         r["first_call_s"] = first_call[variant]
@@ -140,17 +144,81 @@ def collect_rows(args: argparse.Namespace, counts: tuple[int, ...] = (1, 2), ste
                 higher_is_better=True) for n in counts]
 
 
+# experiment=cpu's update: its sizes come from conf/experiment/cpu.yaml, so the rows follow the config.
+CPU_VARIANTS = ("plain", "dreamer", "btrl", "dreamer:bf16", "btrl:bf16", "cvrl:bf16")
+
+
+def cpu_update_args(args: argparse.Namespace, threads: int) -> argparse.Namespace:
+    """A copy of `args` with experiment=cpu's model size, batch and behaviour sizes, cartpole's action dim."""
+    cpu = OmegaConf.load(CONF / "experiment" / "cpu.yaml")
+    model = next(d["override /model"] for d in OmegaConf.to_container(cpu.defaults)
+                 if isinstance(d, dict) and "override /model" in d)
+    out = argparse.Namespace(**vars(args))
+    out.size, out.batch, out.length = model, cpu.trainer.batch_size, cpu.trainer.batch_length
+    out.behavior, out.action_dim, out.threads = OmegaConf.to_container(cpu.behavior), 1, threads
+    out.variants = args.cpu_variants
+    if args.quick:
+        out.size, out.batch, out.length = "tiny", 4, 8
+    return out
+
+
+def cpu_update_rows(args: argparse.Namespace) -> list[dict]:
+    """update/cpu/<variant>/<n>t rows for n in --cpu-threads, each with its own plain baseline."""
+    rows = []
+    for threads in args.cpu_threads:
+        print(f"experiment=cpu update, {threads} thread(s)", file=sys.stderr, flush=True)
+        rows += update_rows(cpu_update_args(args, threads), prefix="update/cpu/", suffix=f"/{threads}t")
+    return rows
+
+
 def smoke_rows(device: str, steps: int | None = None) -> list[dict]:
     """experiment=smoke in-process; seconds per 1000 env steps in collect / update / log (trainer methods timed)."""
+    phases, _ = timed_run(["experiment=smoke", f"device={device}"] + ([f"trainer.steps={steps}"] if steps else []))
+    per_k = 1000 / phases.pop("env_steps")
+    phases.pop("evaluate")  # counted in "other" here, as before
+    other = phases.pop("wall") - sum(phases.values())
+    rows = [row(f"smoke/{phase}", [seconds * per_k], "s/1k_steps") for phase, seconds in phases.items()]
+    rows.append(row("smoke/other", [other * per_k], "s/1k_steps"))  # eval, checkpoints
+    return rows
+
+
+def run_cpu_rows(args: argparse.Namespace) -> list[dict]:
+    """run/cpu_10k/<phase>: seconds of a real experiment=cpu run of 10k env steps (cartpole), per phase.
+
+    One torch thread (as the learn check runs it). The split is what issue 15 measured by hand: wall =
+    collect (env + policy) + update (incl. its logging) + evaluate (incl. its video frames) + other.
+    """
+    steps = 1000 if args.quick else 10_000
+    overrides = ["experiment=cpu", "task=cartpole_swingup", f"trainer.steps={steps}", f"device={args.device}"]
+    if args.quick:
+        overrides += ["model=tiny", "trainer.prefill=500", "trainer.train_every=250", "trainer.batch_size=4",
+                      "trainer.batch_length=8", "callbacks.evaluate.every=500", "callbacks.evaluate.episodes=1"]
+    torch.set_num_threads(1)
+    samples: dict[str, list[float]] = {}
+    for i in range(args.run_repeats):
+        phases, updates = timed_run(overrides)
+        phases.pop("env_steps")
+        phases["other"] = phases["wall"] - sum(v for k, v in phases.items() if k != "wall")
+        for phase, seconds in phases.items():
+            samples.setdefault(phase, []).append(seconds)
+        print(f"  run {i + 1}/{args.run_repeats}: " + ", ".join(f"{k} {v:.1f}s" for k, v in phases.items())
+              + f" ({updates} updates)", file=sys.stderr, flush=True)
+    name = "run/cpu_1k_quick" if args.quick else "run/cpu_10k"
+    return [row(f"{name}/{phase}", s, "s/run", None if phase == "wall" else f"{name}/wall",
+                None if phase == "wall" else samples["wall"]) for phase, s in samples.items()]
+
+
+def timed_run(overrides: list[str]) -> tuple[dict[str, float], int]:
+    """Train in-process with the trainer's phases timed -> ({collect, update, log, evaluate, wall, env_steps}
+    in seconds, updates); update excludes its logging, which is counted in log."""
     from hydra import compose, initialize_config_dir
 
     from btrl.train import build as build_run
     from btrl.trainer import Trainer
 
-    overrides = ["experiment=smoke", f"device={device}"] + ([f"trainer.steps={steps}"] if steps else [])
     with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        cfg = compose("config", overrides=overrides)
-    spent = {"collect": 0.0, "update": 0.0, "log": 0.0}
+        cfg = compose("config", overrides=overrides + ["callbacks.progress=null"])
+    spent = {"collect": 0.0, "update": 0.0, "log": 0.0, "evaluate": 0.0}
 
     def timing(phase: str, method: Callable) -> Callable:
         def wrapper(self, *a, **kw):
@@ -161,7 +229,7 @@ def smoke_rows(device: str, steps: int | None = None) -> list[dict]:
                 spent[phase] += time.perf_counter() - start
         return wrapper
 
-    patched = {"_collect_step": "collect", "update": "update", "_log_update": "log"}
+    patched = {"_collect_step": "collect", "update": "update", "_log_update": "log", "evaluate": "evaluate"}
     originals = {name: getattr(Trainer, name) for name in patched}
     try:
         for name, phase in patched.items():
@@ -180,10 +248,7 @@ def smoke_rows(device: str, steps: int | None = None) -> list[dict]:
         for name, method in originals.items():
             setattr(Trainer, name, method)
     spent["update"] -= spent["log"]  # _log_update runs inside update()
-    per_k = 1000 / trainer.env_step
-    rows = [row(f"smoke/{phase}", [seconds * per_k], "s/1k_steps") for phase, seconds in spent.items()]
-    rows.append(row("smoke/other", [(wall - sum(spent.values())) * per_k], "s/1k_steps"))  # eval, checkpoints
-    return rows
+    return {**spent, "wall": wall, "env_steps": trainer.env_step}, trainer.update_step
 
 
 def _print_summary(rows: list[dict]) -> None:
@@ -201,7 +266,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS))
     parser.add_argument("--parts", nargs="+", default=["update", "env", "collect", "smoke"],
-                        choices=["update", "env", "collect", "smoke"])
+                        choices=["update", "env", "collect", "smoke", "cpu_update", "run_cpu"])
+    parser.add_argument("--cpu-variants", nargs="+", default=list(CPU_VARIANTS),
+                        help="variants of --parts cpu_update")
+    parser.add_argument("--cpu-threads", type=int, nargs="+", default=[1, 2], help="threads of --parts cpu_update")
+    parser.add_argument("--run-repeats", type=int, default=1, help="runs of --parts run_cpu")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1, help="untimed calls per variant (>= 1, the first)")
     parser.add_argument("--threads", type=int, default=2)
@@ -230,6 +299,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows += collect_rows(args, steps=20 if args.quick else 100)
     if "smoke" in args.parts:
         rows += smoke_rows(args.device if args.device != "cpu" else "cpu", 200 if args.quick else None)
+    if "cpu_update" in args.parts:
+        rows += cpu_update_rows(args)
+    if "run_cpu" in args.parts:
+        rows += run_cpu_rows(args)
     print_table(rows)
     _print_summary(rows)
     if not args.no_save and not args.quick:

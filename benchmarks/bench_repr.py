@@ -18,6 +18,10 @@ figures/representation.png.
   python benchmarks/bench_repr.py --quick              # tiny grid, seconds (used by the tests)
   python benchmarks/bench_repr.py --variants dreamer "btrl_prior:objective=btrl,objective.target=prior"
   python benchmarks/bench_repr.py --append ...         # add rows to the existing results file
+  python benchmarks/bench_repr.py --report-only --append --controls 15 50   # + the action-history controls
+
+`--controls W ...` adds, per task x background, the state probe's model-free control `actions@W`: a ridge
+probe from the last W actions alone (btrl.analysis.probes.action_control), seconds on the cached datasets.
 """
 
 from __future__ import annotations
@@ -184,6 +188,23 @@ def run_one(job: tuple) -> list[dict]:
     return rows
 
 
+def control_rows(task: str, background: str, directory: Path, windows: list[int], args) -> list[dict]:
+    """Rows of the action-history controls (variant `actions@W`, target state) on one cached dataset."""
+    from btrl.analysis.probes import action_control
+
+    train, test = load_set(directory, "probe_train"), load_set(directory, "probe_test")
+    rows = []
+    for window in windows:
+        r = action_control(train, test, window)
+        rows.append({"variant": f"actions@{window}", "overrides": [], "task": task, "background": background,
+                     "seed": 0, "target": "state", "feature": r["feature"], "r2_mean": r["r2_mean"],
+                     "r2": r["r2"], "skipped": r["skipped"], "alpha": r["alpha"], "target_std": r["target_std"],
+                     "n_train": r["n_train"], "n_test": r["n_test"], "updates": 0, "final_loss": 0.0,
+                     "train_seconds": 0.0, "probe_seconds": 0.0})
+        print(f"  actions@{window:<6} {task:<17} {background:<8}: state {r['r2_mean']:.2f}", flush=True)
+    return rows
+
+
 # ----------------------------------------------------------------------------------------- reporting
 def summarize(rows: list[dict]) -> list[dict]:
     """Mean, min and max of r2_mean over seeds, per variant x task x background x target."""
@@ -247,7 +268,9 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     summary = {(s["variant"], s["task"], s["background"], s["target"]): s for s in summarize(rows)}
-    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    # The model-free controls are reference lines on the state panels, not bars.
+    controls = list(dict.fromkeys(r["variant"] for r in rows if r["variant"].startswith("actions@")))
+    variants = [v for v in dict.fromkeys(r["variant"] for r in rows) if v not in controls]
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     backgrounds = sorted(dict.fromkeys(r["background"] for r in rows), key=lambda b: b != "none")  # clean first
     panels = [("state", "state R² (posterior)"), ("state@15", "state R² (prior, 15 steps open-loop)"),
@@ -266,6 +289,12 @@ def plot(rows: list[dict], path: Path) -> None:
                 label = "clean" if b == "none" else f"natural ({b})"
                 ax.bar(x + (k - (len(shown) - 1) / 2) * width, mean, width, yerr=err, capsize=3, label=label,
                        color="tab:blue" if b == "none" else "tab:orange")
+            if target.startswith("state"):
+                for style, control in zip(("--", ":", "-."), controls):
+                    level = summary.get((control, task, "none", "state"))
+                    if level:
+                        ax.axhline(level["mean"], color="tab:gray", ls=style, lw=1.2,
+                                   label=f"{control}: last {control.split('@')[1]} actions, no model")
             ax.set_xticks(x, variants, rotation=40, ha="right", fontsize=8)
             ax.axhline(0, color="k", lw=0.5)
             low = min([s["min"] for (v, t, b, g), s in summary.items() if t == task and g == target] + [0])
@@ -299,6 +328,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--append", action="store_true", help="keep the rows of --out not recomputed now")
     parser.add_argument("--report-only", action="store_true",
                         help="write the report from the runs already in <out>.partial.jsonl; train nothing")
+    parser.add_argument("--controls", nargs="*", type=int, default=[],
+                        help="action-history windows W: add the model-free control rows actions@W")
     parser.add_argument("--quick", action="store_true", help="tiny model and dataset, a few updates (tests)")
     args = parser.parse_args(argv)
     if args.quick:
@@ -333,6 +364,9 @@ def main(argv: list[str] | None = None) -> None:
                 log.write("".join(json.dumps(r) + "\n" for r in job_rows))
                 log.flush()
                 rows += job_rows
+    for (task, background), directory in datasets.items():
+        if args.controls:
+            rows += control_rows(task, background, Path(directory), args.controls, args)
     keys = {(r["variant"], r["task"], r["background"], r["seed"]) for r in rows}
     previous = []
     if args.append and args.out.exists():
@@ -340,11 +374,15 @@ def main(argv: list[str] | None = None) -> None:
                     if (r["variant"], r["task"], r["background"], r["seed"]) not in keys]
     all_rows = previous + rows
     seconds = time.perf_counter() - start
-    report = {"meta": {"seconds": seconds, "dataset_seconds": data_seconds, "jobs": args.jobs,
-                       "updates": args.updates, "wm_episodes": args.wm_episodes,
-                       "probe_episodes": args.probe_episodes, "episode_length": args.episode_length,
-                       "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M")},
-              "summary": summarize(all_rows), "rows": all_rows}
+    meta = {"seconds": seconds, "dataset_seconds": data_seconds, "jobs": args.jobs, "updates": args.updates,
+            "wm_episodes": args.wm_episodes, "probe_episodes": args.probe_episodes,
+            "episode_length": args.episode_length, "cpu_count": os.cpu_count(),
+            "date": time.strftime("%Y-%m-%d %H:%M")}
+    if args.append and args.out.exists():  # the file's own run stays its meta; this one is listed after it
+        old = json.loads(args.out.read_text())["meta"]
+        appended = {**meta, "variants": sorted({r["variant"] for r in rows})}
+        meta = {**old, "appended": old.get("appended", []) + [appended]}
+    report = {"meta": meta, "summary": summarize(all_rows), "rows": all_rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n")
     if not args.report_only:  # every run is in the report now

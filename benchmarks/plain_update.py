@@ -10,6 +10,7 @@ losses agree) but computes the losses as a straightforward port would. What diff
 - imagination: `actor(feat).rsample()` then `rssm.img_step` per step, lists and `torch.stack`, eager (btrl
   can compile the imagination step: `ActorCritic(compile=True)`).
 - float32, eager, `torch.backends` defaults, no autocast, no torch.compile anywhere.
+- optimizers: `torch.optim.Adam` with its defaults (btrl's Agent asks for the fused CPU/CUDA kernel).
 
 The same in both: the loss formulas, one backward over the summed losses, clipping per optimizer, Adam
 (what btrl's Trainer.update does), and the order in which random numbers are drawn.
@@ -98,15 +99,25 @@ def plain_losses(agent: torch.nn.Module, batch: dict[str, Tensor]) -> dict[str, 
     return {"model": model_loss, "actor": actor_loss, "critic": critic_loss}
 
 
+def plain_optimizers(agent: torch.nn.Module) -> dict:
+    """The agent's optimizer groups, each with a default (unfused) Adam of the agent's learning rates."""
+    specs = agent.configure_optimizers()
+    for spec in specs.values():
+        group = spec.optimizer.param_groups[0]
+        spec.optimizer = torch.optim.Adam(spec.params, lr=group["lr"], eps=group["eps"])
+    return specs
+
+
 def make_update(agent: torch.nn.Module, batch: dict[str, Tensor],
                 losses_fn: Callable[[torch.nn.Module, dict[str, Tensor]], dict[str, Tensor]] | None = None
                 ) -> Callable[[], dict[str, Tensor]]:
     """One full update as Trainer.update does it (minus callbacks and logging): losses, backward, clip, Adam.
 
-    `losses_fn(agent, batch)` defaults to the plain losses; pass `lambda a, b: a.training_step(b)[0]` for btrl's.
+    `losses_fn(agent, batch)` defaults to the plain losses (with plain Adam); pass
+    `lambda a, b: a.training_step(b)[0]` for btrl's (with the agent's own optimizers).
     """
+    specs = plain_optimizers(agent) if losses_fn is None else agent.configure_optimizers()
     losses_fn = losses_fn or plain_losses
-    specs = agent.configure_optimizers()
 
     def update() -> dict[str, Tensor]:
         losses = losses_fn(agent, batch)

@@ -165,3 +165,26 @@ def test_collector_returns_episodes_in_replay_format() -> None:
         np.testing.assert_array_equal(ep["reward"][1:], ep["action"][1:, 0])  # action t led to obs/reward t
         assert ep["is_first"].tolist() == [True] + [False] * (steps - 1) and not ep["is_terminal"].any()
         assert (np.abs(ep["action"]) <= 1).all()
+
+
+def test_agent_adam_is_fused_and_steps_like_the_default_adam():
+    fast, plain = tiny_agent("btrl"), tiny_agent("btrl")
+    fast_specs, plain_specs = fast.configure_optimizers(), plain_update.plain_optimizers(plain)
+    assert all(s.optimizer.defaults["fused"] for s in fast_specs.values())
+    assert not any(s.optimizer.defaults["fused"] for s in plain_specs.values())
+    # The fused CPU kernel reads a gradient with the parameter's strides (channels_last convolution weights
+    # here); autograd's layout contract gives every gradient its parameter's strides, as backward shows.
+    losses_and_grads(fast, lambda a, b: a.training_step(b)[0], batch())
+    assert all(p.grad.stride() == p.stride() for p in fast.parameters() if p.grad is not None)
+    torch.manual_seed(0)
+    for _ in range(3):  # the same gradients into both: Adam's moments matter from the second step on
+        grads = [torch.randn_like(p) for p in fast.parameters()]
+        for agent, specs in ((fast, fast_specs), (plain, plain_specs)):
+            for p, grad in zip(agent.parameters(), grads):
+                p.grad = grad.clone()
+            for spec in specs.values():
+                spec.optimizer.step()
+    for (name, p), q in zip(fast.named_parameters(), plain.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-7, msg=name)
+    start = tiny_agent("btrl").parameters()
+    assert all(not torch.equal(p, q) for p, q in zip(fast.parameters(), start))  # every weight moved

@@ -110,7 +110,7 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
     out, figure = tmp_path / "repr.json", tmp_path / "repr.png"
     proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
                            "--variants", "dreamer", "cvrl", "--cache", str(tmp_path / "data"), "--out", str(out),
-                           "--figure", str(figure), "--jobs", "1"],
+                           "--figure", str(figure), "--jobs", "1", "--controls", "3"],
                           cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(out.read_text())
@@ -120,4 +120,8 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
         assert (variant, "builtin", "background") in keys and (variant, "none", "background") not in keys
     assert figure.stat().st_size > 10_000
     assert "| dreamer | cartpole_swingup |" in proc.stdout
+    controls = [r for r in report["rows"] if r["variant"] == "actions@3"]
+    assert {(r["background"], r["target"], r["feature"]) for r in controls} == {
+        ("none", "state", "actions@3"), ("builtin", "state", "actions@3")}
+    assert all(np.isfinite(r["r2_mean"]) for r in controls)
     assert not out.with_suffix(".partial.jsonl").exists()  # merged into the report

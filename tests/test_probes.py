@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from btrl.analysis.probes import episode_folds, latent_features, linear_probe
+from btrl.analysis.probes import action_control, action_history, episode_folds, latent_features, linear_probe
 
 
 def _episodes(rng: np.random.Generator, n: int, length: int, dims: int) -> tuple[np.ndarray, np.ndarray]:
@@ -116,3 +116,34 @@ def test_non_finite_features_are_reported_not_raised():
     x[4, 1] = np.inf
     result = linear_probe(x, np.arange(20.0), np.ones((10, 3)), np.arange(10.0))
     assert result["r2_mean"] is None and result["error"] == "non-finite features" and result["r2"] == [None]
+
+
+def test_action_history_lags_the_actions_and_pads_the_episode_start():
+    action = np.arange(1, 11, dtype=np.float32).reshape(5, 2)  # (L=5, A=2): rows [1,2], [3,4], ...
+    history = action_history({"action": action}, window=3)
+    assert history.shape == (5, 6)
+    np.testing.assert_array_equal(history[0], [1, 2, 0, 0, 0, 0])  # nothing before the start
+    np.testing.assert_array_equal(history[4], [9, 10, 7, 8, 5, 6])  # newest first: a[4], a[3], a[2]
+    with pytest.raises(ValueError, match="window"):
+        action_history({"action": action}, window=0)
+
+
+def test_action_control_scores_a_state_made_of_recent_actions_and_not_one_made_of_the_start():
+    rng = np.random.default_rng(0)
+
+    def episodes(n: int, memory: bool) -> list[dict]:
+        out = []
+        for _ in range(n):
+            action = rng.uniform(-1, 1, size=(200, 2)).astype(np.float32)
+            # A system that forgets its start (the state is the last 4 actions' sum) or one that remembers it.
+            if memory:
+                state = np.repeat(rng.normal(size=(1, 2)), 200, 0) + 0.01 * np.cumsum(action, 0)
+            else:
+                state = sum(np.roll(action, j, 0) * (np.arange(200) >= j)[:, None] for j in range(4))
+            out.append({"action": action, "state": state.astype(np.float32)})
+        return out
+
+    forgetful = action_control(episodes(6, False), episodes(3, False), window=8)
+    assert forgetful["feature"] == "actions@8" and forgetful["r2_mean"] > 0.95
+    assert action_control(episodes(6, False), episodes(3, False), window=1)["r2_mean"] < 0.5  # too short
+    assert action_control(episodes(6, True), episodes(3, True), window=8)["r2_mean"] < 0.1

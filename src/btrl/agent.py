@@ -56,13 +56,18 @@ class Agent(nn.Module):
         self.behavior.compile_steps(True, mode)
 
     def configure_optimizers(self) -> dict[str, OptimizerSpec]:
-        """Adam for the world model (objective networks included), the actor and the critic."""
+        """Adam for the world model (objective networks included), the actor and the critic.
+
+        The fused kernel where torch has one for the parameters' device (CPU, CUDA): the same update rule in
+        one pass over all parameters, 3x faster than the default on this CPU at experiment=cpu sizes.
+        """
         groups = {"model": self.world_model, "actor": self.behavior.actor, "critic": self.behavior.critic}
         specs = {}
         for name, module in groups.items():
             params = list(module.parameters())
-            specs[name] = OptimizerSpec(torch.optim.Adam(params, lr=self.lrs[name], eps=self.adam_eps),
-                                        params, self.grad_clip)
+            fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in params)
+            optimizer = torch.optim.Adam(params, lr=self.lrs[name], eps=self.adam_eps, fused=fused or None)
+            specs[name] = OptimizerSpec(optimizer, params, self.grad_clip)
         return specs
 
     def training_step(self, batch: dict[str, Tensor], diagnostics: bool = False

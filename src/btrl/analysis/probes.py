@@ -130,6 +130,31 @@ def latent_features(world_model: torch.nn.Module, episodes: Sequence[dict[str, n
     return out
 
 
+def action_history(episode: dict[str, np.ndarray], window: int) -> np.ndarray:
+    """(L, window·A) float32: at step t the actions that led to steps t-window+1..t, newest first, zeros
+    before the episode's start (action[t] is the one that led to obs[t])."""
+    if window < 1:
+        raise ValueError(f"action history window must be >= 1, got {window}")
+    action = np.asarray(episode["action"], np.float32)  # (L, A)
+    length, dims = action.shape
+    padded = np.concatenate([np.zeros((window - 1, dims), np.float32), action])  # (window - 1 + L, A)
+    lags = [padded[window - 1 - j: window - 1 - j + length] for j in range(window)]  # lag j: action[t - j]
+    return np.concatenate(lags, 1)
+
+
+def action_control(train_episodes: Sequence[dict], test_episodes: Sequence[dict], window: int) -> dict:
+    """The state probe's control without any model: ridge from the last `window` actions to the state.
+
+    Where this scores as high as a world model's latent, the state is predictable from the action history
+    alone (the system forgets its start), so that state probe cannot tell what the model learned from pixels.
+    """
+    x_train, groups = _stack([action_history(ep, window) for ep in train_episodes])
+    x_test, _ = _stack([action_history(ep, window) for ep in test_episodes])
+    y_train = np.concatenate([ep["state"] for ep in train_episodes])
+    y_test = np.concatenate([ep["state"] for ep in test_episodes])
+    return {"feature": f"actions@{window}", **linear_probe(x_train, y_train, x_test, y_test, train_groups=groups)}
+
+
 def background_targets(episode: dict[str, np.ndarray], source, split: str, size: int = 64,
                        cache_mb: float = 512, side: int = BACKGROUND_SIZE) -> np.ndarray:
     """(L, side²) grey background frame shown at each step (looked up from `video`/`frame`), in [0, 1]."""

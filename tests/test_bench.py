@@ -1,0 +1,34 @@
+"""`make bench`'s experiment=cpu rows: the update at experiment=cpu sizes and the split of a real run."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_all  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+
+def test_cpu_update_and_run_rows_quick(monkeypatch):
+    monkeypatch.setenv("BTRL_NO_PROGRESS", "1")
+    args = bench_all.parse_args(["--quick", "--parts", "cpu_update", "run_cpu", "--cpu-threads", "1",
+                                 "--cpu-variants", "plain", "btrl:bf16", "--no-save"])
+    # The sizes come from conf/experiment/cpu.yaml (the quick run shrinks the model and batch only).
+    cpu = bench_all.cpu_update_args(bench_all.parse_args([]), threads=1)
+    assert (cpu.size, cpu.batch, cpu.length, cpu.action_dim) == ("small", 16, 32, 1)
+    assert cpu.behavior["actor_units"] == 128 and cpu.behavior["critic_layers"] == 2
+    rows = {r["name"]: r for r in bench_all.main(["--quick", "--parts", "cpu_update", "run_cpu", "--cpu-threads",
+                                                  "1", "--cpu-variants", "plain", "btrl:bf16", "--no-save"])}
+    assert args.cpu_variants == ["plain", "btrl:bf16"]
+    fast, plain = rows["update/cpu/btrl/bf16/1t"], rows["update/cpu/plain/1t"]
+    assert fast["baseline"] == "update/cpu/plain/1t" and fast["threads"] == 1
+    assert fast["ratio"] == pytest.approx(fast["median"] / plain["median"])
+    phases = {name.split("/")[-1]: r["median"] for name, r in rows.items() if name.startswith("run/")}
+    assert set(phases) == {"collect", "update", "log", "evaluate", "other", "wall"}
+    assert phases["update"] > 0 and phases["collect"] > 0 and phases["evaluate"] > 0
+    assert phases["other"] >= 0
+    assert sum(v for k, v in phases.items() if k != "wall") == pytest.approx(phases["wall"])
