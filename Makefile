@@ -7,7 +7,7 @@ TORCH_VERSION ?= 2.13.0
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install system-deps test test-fast lint train preview bench bench-env bench-model bench-update bench-repr learn-check clean
+.PHONY: install system-deps test test-fast lint train preview bench bench-cpu bench-env bench-model bench-update bench-repr learn-check clean
 
 install: system-deps $(VENV)/.installed
 
@@ -49,6 +49,10 @@ preview:
 
 bench: 
 	$(PY) benchmarks/bench_all.py
+
+# The experiment=cpu update (1 and 2 threads) and the phase split of a real 10k-step run (README, benchmarks).
+bench-cpu:
+	$(PY) benchmarks/bench_all.py --parts cpu_update run_cpu --repeats 5
 
 bench-env:
 	$(PY) benchmarks/bench_env.py
