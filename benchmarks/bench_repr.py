@@ -189,19 +189,20 @@ def run_one(job: tuple) -> list[dict]:
 
 
 def control_rows(task: str, background: str, directory: Path, windows: list[int], args) -> list[dict]:
-    """Rows of the action-history controls (variant `actions@W`, target state) on one cached dataset."""
+    """Rows of the action-history controls (variant `actions@W`, targets state and reward) on one dataset."""
     from btrl.analysis.probes import action_control
 
     train, test = load_set(directory, "probe_train"), load_set(directory, "probe_test")
     rows = []
     for window in windows:
-        r = action_control(train, test, window)
-        rows.append({"variant": f"actions@{window}", "overrides": [], "task": task, "background": background,
-                     "seed": 0, "target": "state", "feature": r["feature"], "r2_mean": r["r2_mean"],
-                     "r2": r["r2"], "skipped": r["skipped"], "alpha": r["alpha"], "target_std": r["target_std"],
-                     "n_train": r["n_train"], "n_test": r["n_test"], "updates": 0, "final_loss": 0.0,
-                     "train_seconds": 0.0, "probe_seconds": 0.0})
-        print(f"  actions@{window:<6} {task:<17} {background:<8}: state {r['r2_mean']:.2f}", flush=True)
+        for target in ("state", "reward"):
+            r = action_control(train, test, window, target)
+            rows.append({"variant": f"actions@{window}", "overrides": [], "task": task, "background": background,
+                         "seed": 0, "target": target, "feature": r["feature"], "r2_mean": r["r2_mean"],
+                         "r2": r["r2"], "skipped": r["skipped"], "alpha": r["alpha"],
+                         "target_std": r["target_std"], "n_train": r["n_train"], "n_test": r["n_test"],
+                         "updates": 0, "final_loss": 0.0, "train_seconds": 0.0, "probe_seconds": 0.0})
+            print(f"  actions@{window:<6} {task:<17} {background:<8}: {target} {r['r2_mean']:.2f}", flush=True)
     return rows
 
 

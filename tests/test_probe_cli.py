@@ -122,6 +122,6 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
     assert "| dreamer | cartpole_swingup |" in proc.stdout
     controls = [r for r in report["rows"] if r["variant"] == "actions@3"]
     assert {(r["background"], r["target"], r["feature"]) for r in controls} == {
-        ("none", "state", "actions@3"), ("builtin", "state", "actions@3")}
+        (b, t, "actions@3") for b in ("none", "builtin") for t in ("state", "reward")}
     assert all(np.isfinite(r["r2_mean"]) for r in controls)
     assert not out.with_suffix(".partial.jsonl").exists()  # merged into the report

@@ -142,16 +142,17 @@ def action_history(episode: dict[str, np.ndarray], window: int) -> np.ndarray:
     return np.concatenate(lags, 1)
 
 
-def action_control(train_episodes: Sequence[dict], test_episodes: Sequence[dict], window: int) -> dict:
-    """The state probe's control without any model: ridge from the last `window` actions to the state.
+def action_control(train_episodes: Sequence[dict], test_episodes: Sequence[dict], window: int,
+                   target: str = "state") -> dict:
+    """A probe's control without any model: ridge from the last `window` actions to `target` (state, reward).
 
-    Where this scores as high as a world model's latent, the state is predictable from the action history
-    alone (the system forgets its start), so that state probe cannot tell what the model learned from pixels.
+    Where this scores as high as a world model's latent, the target is predictable from the action history
+    alone (the system forgets its start), so that probe cannot tell what the model learned from pixels.
     """
     x_train, groups = _stack([action_history(ep, window) for ep in train_episodes])
     x_test, _ = _stack([action_history(ep, window) for ep in test_episodes])
-    y_train = np.concatenate([ep["state"] for ep in train_episodes])
-    y_test = np.concatenate([ep["state"] for ep in test_episodes])
+    y_train = np.concatenate([ep[target] for ep in train_episodes])
+    y_test = np.concatenate([ep[target] for ep in test_episodes])
     return {"feature": f"actions@{window}", **linear_probe(x_train, y_train, x_test, y_test, train_groups=groups)}
 
 
