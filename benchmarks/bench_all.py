@@ -6,7 +6,7 @@
     an experiment=smoke run, split into collect / update / log, (e) `--parts cpu_update`: the update at
     experiment=cpu sizes (model=small, its actor and critic, 16 x 32, cartpole's one action), float32 and bf16,
     1 and 2 threads, each against the plain update of the same sizes and threads: rows update/cpu/<variant>/<n>t,
-    (f) `--parts run_cpu`: a real experiment=cpu run of 10k env steps (5k prefill + 250 updates), its wall time
+    (f) `--parts run_cpu`: a real experiment=cpu run of 10k env steps (5k prefill + 300 updates), its wall time
     split into collect / update / evaluate / log / other: rows run/cpu_10k/<phase> (`--run-repeats` runs).
 
 Updates are timed round-robin (each repeat times every variant once), so load from other processes on a

@@ -188,7 +188,7 @@ def run_one(job: tuple) -> list[dict]:
     return rows
 
 
-def control_rows(task: str, background: str, directory: Path, windows: list[int], args) -> list[dict]:
+def control_rows(task: str, background: str, directory: Path, windows: list[int]) -> list[dict]:
     """Rows of the action-history controls (variant `actions@W`, targets state and reward) on one dataset."""
     from btrl.analysis.probes import action_control
 
@@ -365,9 +365,8 @@ def main(argv: list[str] | None = None) -> None:
                 log.write("".join(json.dumps(r) + "\n" for r in job_rows))
                 log.flush()
                 rows += job_rows
-    for (task, background), directory in datasets.items():
-        if args.controls:
-            rows += control_rows(task, background, Path(directory), args.controls, args)
+    for (task, background), directory in datasets.items() if args.controls else ():
+        rows += control_rows(task, background, Path(directory), args.controls)
     keys = {(r["variant"], r["task"], r["background"], r["seed"]) for r in rows}
     previous = []
     if args.append and args.out.exists():
