@@ -22,20 +22,22 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 OBJECTIVES = ("dreamer", "cvrl", "btrl")
 
 
-def _model_cfg(size: str) -> dict:
-    """Model config of `size` with its `defaults` (one level, as in conf/model/) merged in by hand."""
-    cfg = OmegaConf.load(CONF / "model" / f"{size}.yaml")
+def _group_cfg(group: str, name: str) -> dict:
+    """conf/<group>/<name>.yaml with its `defaults` in the same group (one level, as conf/model/ and
+    conf/objective/ use them) merged in by hand."""
+    cfg = OmegaConf.load(CONF / group / f"{name}.yaml")
     base = OmegaConf.create()
-    for name in cfg.pop("defaults", []):
-        if name != "_self_":
-            base = OmegaConf.merge(base, OmegaConf.load(CONF / "model" / f"{name}.yaml"))
+    for parent in cfg.pop("defaults", []):
+        if parent != "_self_":
+            base = OmegaConf.merge(base, OmegaConf.load(CONF / group / f"{parent}.yaml"))
     return OmegaConf.merge(base, cfg)
 
 
-def build(size: str, objective: str, action_dim: int, image: int) -> torch.nn.Module:
-    """World model of conf/model/<size>.yaml with conf/objective/<objective>.yaml, as the trainer builds it."""
-    cfg = OmegaConf.create({"model": _model_cfg(size),
-                            "objective": OmegaConf.load(CONF / "objective" / f"{objective}.yaml")})
+def build(size: str, objective: str, action_dim: int, image: int, model: dict | None = None) -> torch.nn.Module:
+    """World model of conf/model/<size>.yaml (+ `model` settings) with conf/objective/<objective>.yaml, as the
+    trainer builds it."""
+    cfg = OmegaConf.create({"model": OmegaConf.merge(_group_cfg("model", size), model or {}),
+                            "objective": _group_cfg("objective", objective)})
     return instantiate(cfg.model)(obs_shape=(image, image, 3), action_dim=action_dim,
                                   objective=instantiate(cfg.objective))
 
