@@ -2,7 +2,8 @@
 
 `make learn-check` (run by hand, not a test; 25-35 min per run on one core). Every combination trains through
 the real CLI into <out>/<objective>_<behavior>_<background>_s<seed>; with --parallel up to --jobs runs (default:
-one per core) train at once, one thread each, each logging to <run>.log. A random policy is scored once per
+one per core) train at once, each logging to <run>.log, with --threads torch threads each (default: the caller's
+OMP_NUM_THREADS, else cores / --jobs; two checks side by side each need --threads 1). A random policy is scored once per
 task and background on the runs' eval env (>= --random-episodes episodes) and cached with its episode count
 and 95% interval in benchmarks/random_baseline.json. Prints, per objective, behaviour and background: the
 per-seed finals (mean of the last 2 evaluations), their mean, IQM and 95% bootstrap intervals over seeds, each
@@ -82,12 +83,13 @@ def plan(args: argparse.Namespace, out: Path) -> list[Run]:
 def train(runs: list[Run], args: argparse.Namespace) -> dict[Path, float]:
     """Fresh runs through `python -m btrl.train` (old run directories are removed); seconds per run.
 
-    One after another with every core, or with --parallel up to `args.jobs` at once, one thread each.
+    One after another with every core, or with --parallel up to `args.jobs` at once, `run_threads` threads each.
     """
     jobs = max(1, min(args.jobs, len(runs))) if args.parallel else 1
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     if args.parallel:
-        env["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // jobs))
+        env["OMP_NUM_THREADS"] = str(run_threads(args, os.environ, jobs))
+        print(f"{len(runs)} run(s), up to {jobs} at once, {env['OMP_NUM_THREADS']} torch thread(s) each", flush=True)
     queue, running, seconds = list(runs), {}, {}
     while queue or running:
         while queue and len(running) < jobs:
@@ -114,6 +116,21 @@ def train(runs: list[Run], args: argparse.Namespace) -> dict[Path, float]:
             seconds[run.dir] = time.perf_counter() - start
             print(f"done: {run.name} in {seconds[run.dir] / 60:.1f} min", flush=True)
     return seconds
+
+
+def run_threads(args: argparse.Namespace, environ: dict[str, str], jobs: int) -> int:
+    """Torch threads per run when `jobs` runs train at once: --threads, else the caller's OMP_NUM_THREADS, else
+    cores / jobs.
+
+    The caller's setting wins over the default: two checks side by side, each with one run, used to give each
+    run both cores (OMP_NUM_THREADS=2), and four OpenMP threads on two cores made updates 5-7x and collection
+    3-4x slower than one run alone.
+    """
+    if args.threads is not None:
+        return args.threads
+    if environ.get("OMP_NUM_THREADS", "").isdigit() and int(environ["OMP_NUM_THREADS"]) > 0:
+        return int(environ["OMP_NUM_THREADS"])
+    return max(1, (os.cpu_count() or 1) // jobs)
 
 
 def run_seconds(run_dir: Path) -> float:
@@ -317,6 +334,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--parallel", action="store_true", help="train up to --jobs runs at once, one core each")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="runs at once with --parallel "
                         "(default: the number of cores)")
+    parser.add_argument("--threads", type=int, default=None, choices=range(1, 1025), metavar="N",
+                        help="torch threads per run with --parallel (default: OMP_NUM_THREADS if set, else cores / "
+                        "--jobs)")
     parser.add_argument("--random-episodes", type=int, default=100,
                         help="random-policy episodes per background (cached; rescored only if the cache has fewer)")
     parser.add_argument("--random-cache", type=Path, default=RANDOM_CACHE)

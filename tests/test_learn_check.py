@@ -91,7 +91,21 @@ def test_dry_run_compares_two_behaviors(tmp_path):
     assert summary["random"]["none"]["episodes"] == 2 and len(summary["runs"]) == 2
     assert (out / "learn_check.png").stat().st_size and (out / "learn_check_finals.png").stat().st_size
     assert "IQM" in proc.stdout and "plateau" in proc.stdout
+    assert "2 run(s), up to 2 at once" in proc.stdout
     # --no-train scores the same runs again without training.
     again = subprocess.run(command + ["--no-train"], capture_output=True, text=True, env=cli_env(), cwd=ROOT,
                            timeout=300)
     assert again.returncode == proc.returncode, again.stderr[-3000:]
+
+
+def test_threads_per_run_keep_the_callers_setting(monkeypatch):
+    monkeypatch.setattr(learn_check.os, "cpu_count", lambda: 8)
+    args = learn_check.parse_args(["--parallel", "--jobs", "2"])
+    assert learn_check.run_threads(args, {}, jobs=2) == 4  # cores / runs at once
+    assert learn_check.run_threads(args, {}, jobs=1) == 8  # one run: every core
+    assert learn_check.run_threads(args, {"OMP_NUM_THREADS": "1"}, jobs=1) == 1  # a check beside another
+    assert learn_check.run_threads(args, {"OMP_NUM_THREADS": "junk"}, jobs=2) == 4
+    args = learn_check.parse_args(["--parallel", "--threads", "3"])
+    assert learn_check.run_threads(args, {"OMP_NUM_THREADS": "1"}, jobs=2) == 3
+    with pytest.raises(SystemExit):
+        learn_check.parse_args(["--threads", "0"])
