@@ -35,7 +35,7 @@ from btrl.replay import EpisodeReplay  # noqa: E402
 from btrl.networks import MLP  # noqa: E402
 
 
-def grad_norms(wm, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+def grad_norms(wm: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, float]:
     """Norm of each scaled loss term's gradient on the parameters the terms share (encoder and RSSM).
 
     The KL is taken without its free-nats clamp, i.e. what it pulls with on a batch where it exceeds them.
@@ -63,7 +63,8 @@ def parse_value(text: str) -> object:
     return yaml.safe_load(text) if text else text
 
 
-def held_out_mae(wm, head, batches: list[dict[str, torch.Tensor]]) -> tuple[float, float]:
+def held_out_mae(wm: torch.nn.Module, head: torch.nn.Module | None,
+                 batches: list[dict[str, torch.Tensor]]) -> tuple[float, float]:
     """(reward head's MAE, MAE of predicting each batch's own mean reward) over fixed held-out batches."""
     errors, baselines = [], []
     with torch.no_grad():
