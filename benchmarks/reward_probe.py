@@ -89,6 +89,7 @@ def probe_objective(objective: str, replay: EpisodeReplay, eval_batches: list[di
     reward model that knows no more than the mean.
     """
     torch.manual_seed(args.seed)
+    replay.reseed(args.seed)  # every objective trains on the same batches
     wm = build(args.size, objective, action_dim, image, args.model)
     if args.reward_scale is not None:
         wm.scales["reward"] = args.reward_scale

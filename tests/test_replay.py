@@ -61,6 +61,18 @@ def test_sampling_is_deterministic_given_seed(tmp_path):
     assert not np.array_equal(a["reward"], c["reward"])
 
 
+def test_reseed_restarts_the_sampling_stream(tmp_path):
+    replay = EpisodeReplay(tmp_path, seed=3)
+    for i in range(4):
+        replay.add_episode(make_episode(i, 20))
+    first = [replay.sample(8, 6) for _ in range(2)]
+    replay.reseed(3)
+    again = [replay.sample(8, 6) for _ in range(2)]
+    for a, b in zip(first, again):
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not np.array_equal(first[0]["reward"], first[1]["reward"])
+
+
 def test_windows_stay_inside_one_episode_and_are_contiguous(tmp_path):
     replay = EpisodeReplay(tmp_path, seed=3)
     lengths = {i: 5 + 3 * i for i in range(6)}  # 6..21 frames

@@ -68,6 +68,10 @@ def test_every_objective_and_model_setting_builds(tmp_path):
     assert {"btrl", "btrl_r2", "cvrl", "dreamer", "none", "tpc"} <= set(reward_probe.OBJECTIVES)
     for r in results:
         assert len(r["history"]) == 3 and all(np.isfinite(h["held_out_mae"]) for h in r["history"])
+    # Every objective trains on the same batches: the same objective twice gives the same history.
+    twice = _probe(episodes, "--objectives", "none", "none", "--updates", "4", "--every", "2")
+    untimed = [[{k: v for k, v in h.items() if k != "seconds"} for h in r["history"]] for r in twice]
+    assert untimed[0] == untimed[1] and untimed[0][-1]["train_mae"] != untimed[0][0]["train_mae"]
 
 
 def test_bad_input_is_refused(tmp_path):

@@ -222,6 +222,10 @@ class EpisodeReplay:
         """The cached episodes, oldest first (the arrays themselves: do not modify them)."""
         return list(self._episodes)
 
+    def reseed(self, seed: int) -> None:
+        """Restart the sampling stream: the next samples are those of a fresh replay made with `seed`."""
+        self._rng = np.random.default_rng(seed)
+
     def sample(self, batch_size: int, length: int, keys: tuple[str, ...] = KEYS) -> dict[str, np.ndarray]:
         """Return `batch_size` windows of `length` consecutive steps, each from one episode: arrays (B, T, ...).
 
