@@ -80,16 +80,9 @@ def held_out_mae(wm: torch.nn.Module, head: torch.nn.Module | None,
     return sum(errors) / len(errors), sum(baselines) / len(baselines)
 
 
-def probe_objective(objective: str, replay: EpisodeReplay, eval_batches: list[dict[str, torch.Tensor]],
-                    args: argparse.Namespace, action_dim: int, image: int) -> dict:
-    """Train a fresh world model with `objective` on the replay; the held-out reward error every --every updates.
-
-    `learned_at` is the first update whose held-out MAE is below --threshold x the batch-mean predictor's
-    (None if it never is within --updates): until then the actor of a run with this objective optimises a
-    reward model that knows no more than the mean.
-    """
+def configured_model(objective: str, args: argparse.Namespace, action_dim: int, image: int) -> torch.nn.Module:
+    """A fresh world model with `objective`, the --model settings, --reward-scale, --free-nats and --scale."""
     torch.manual_seed(args.seed)
-    replay.reseed(args.seed)  # every objective trains on the same batches
     wm = build(args.size, objective, action_dim, image, args.model)
     if args.reward_scale is not None:
         wm.scales["reward"] = args.reward_scale
@@ -100,6 +93,19 @@ def probe_objective(objective: str, replay: EpisodeReplay, eval_batches: list[di
         if term not in wm.scales:
             raise SystemExit(f"--scale: no loss term {term!r}; terms: {sorted(wm.scales)}")
         wm.scales[term] = float(value)
+    return wm
+
+
+def probe_objective(objective: str, replay: EpisodeReplay, eval_batches: list[dict[str, torch.Tensor]],
+                    args: argparse.Namespace, action_dim: int, image: int) -> dict:
+    """Train a fresh world model with `objective` on the replay; the held-out reward error every --every updates.
+
+    `learned_at` is the first update whose held-out MAE is below --threshold x the batch-mean predictor's
+    (None if it never is within --updates): until then the actor of a run with this objective optimises a
+    reward model that knows no more than the mean.
+    """
+    replay.reseed(args.seed)  # every objective trains on the same batches
+    wm = configured_model(objective, args, action_dim, image)
     head = MLP(wm.encoder.out_dim, 1, 200, 2) if args.head == "embed" else None
     params = list(wm.parameters()) + (list(head.parameters()) if head is not None else [])
     optimizer = torch.optim.Adam(params, lr=6e-4, eps=1e-7)
@@ -187,17 +193,16 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(f"{replay}")
     if args.grad_norms:
         for objective in args.objectives:
-            torch.manual_seed(args.seed)
-            wm = build(args.size, objective, action_dim, image, args.model)
+            wm = configured_model(objective, args, action_dim, image)
             print(f"{objective}/{args.size}, batch {args.batch} x {args.length}, scales {wm.scales}")
             print("gradient norm on encoder + RSSM parameters of each scaled loss term, fresh model:")
             for _ in range(5):
                 batch = {k: torch.as_tensor(v) for k, v in replay.sample(args.batch, args.length).items()}
                 print("  " + "  ".join(f"{k} {v:.3g}" for k, v in grad_norms(wm, batch).items()))
         return []
-    held_out = EpisodeReplay(args.episodes, capacity_frames=10**9, seed=args.seed + 1000)
-    held_out.load()
-    eval_batches = [{k: torch.as_tensor(v) for k, v in held_out.sample(args.batch, args.length).items()}
+    # A draw of its own, fixed for every objective (windows may come from the training episodes).
+    replay.reseed(args.seed + 1000)
+    eval_batches = [{k: torch.as_tensor(v) for k, v in replay.sample(args.batch, args.length).items()}
                     for _ in range(args.eval_batches)]
     results = [probe_objective(objective, replay, eval_batches, args, action_dim, image)
                for objective in args.objectives]
