@@ -9,7 +9,10 @@ train the world model; `--probe-episodes` more on the training videos fit the pr
 eval videos test them. For each variant x seed a world model of experiment=cpu's size (model=small) is
 trained on the dataset for `--updates` updates (16 x 32 batches, bf16 autocast, Adam 6e-4, clip 100: the
 Trainer's settings) and probed with btrl.analysis.probes (posterior, prior k = 1 and 15 open-loop, reward,
-background leakage). Runs go one per process (`--jobs`, one torch thread each).
+the state on other episodes of the training videos, background leakage). Runs go one per process (`--jobs`,
+one torch thread each). A variant with `state_supervision=W` is an oracle: a linear head on the posterior
+regresses the state with weight W beside the world-model loss, which bounds what this model and budget can
+read through the pixels (split_state_supervision).
 
 Writes benchmarks/repr_results.json (one row per variant x task x background x seed x probe target) and
 figures/representation.png.
@@ -17,6 +20,7 @@ figures/representation.png.
   python benchmarks/bench_repr.py                      # the default grid (README table)
   python benchmarks/bench_repr.py --quick              # tiny grid, seconds (used by the tests)
   python benchmarks/bench_repr.py --variants dreamer "btrl_prior:objective=btrl,objective.target=prior"
+  python benchmarks/bench_repr.py --variants "oracle:objective=none,state_supervision=1"   # the ceiling
   python benchmarks/bench_repr.py --append ...         # add rows to the existing results file
   python benchmarks/bench_repr.py --report-only --append --controls 15 50   # + the action-history controls
 
@@ -64,6 +68,25 @@ def parse_variant(spec: str) -> tuple[str, list[str]]:
     if not any(o.startswith("objective=") for o in overrides):
         overrides.insert(0, f"objective={label}")
     return label, overrides
+
+
+def split_state_supervision(overrides: list[str]) -> tuple[float, list[str]]:
+    """Take the benchmark's own key `state_supervision=W` out of a variant's overrides -> (W, Hydra overrides).
+
+    W > 0 makes the variant an oracle: a linear head on the posterior feature regresses the task's
+    (standardised) state with weight W next to the world-model loss, so the latent is told what to hold. Its
+    probe says how much state this model size and budget can carry through the pixels at all: the ceiling
+    the unsupervised objectives are read against.
+    """
+    weight, rest = 0.0, []
+    for override in overrides:
+        if override.startswith("state_supervision="):
+            weight = float(override.split("=", 1)[1])
+            if weight < 0:
+                raise ValueError(f"state_supervision must be >= 0, got {weight}")
+        else:
+            rest.append(override)
+    return weight, rest
 
 
 def compose(overrides: list[str]):
@@ -121,18 +144,35 @@ def load_set(directory: Path, name: str) -> list[dict]:
 
 # ------------------------------------------------------------------------------------------- one run
 def train_world_model(world_model, replay, updates: int, batch: int, length: int, lr: float, eps: float,
-                      clip: float, precision: str, seed: int) -> list[float]:
-    """Offline world-model training on `replay` as the Trainer does it; returns the model loss per update."""
+                      clip: float, precision: str, seed: int, state_supervision: float = 0.0) -> list[float]:
+    """Offline world-model training on `replay` as the Trainer does it; returns the model loss per update.
+
+    state_supervision > 0: the oracle (split_state_supervision); its head's MSE on the state, standardised
+    with the replay's statistics, is added with that weight and its head is trained with the model.
+    """
     import torch
+
+    from btrl.replay.episodes import KEYS
 
     torch.manual_seed(seed)
     params = list(world_model.parameters())
+    keys, head = KEYS, None
+    if state_supervision > 0:
+        states = np.concatenate([ep["state"] for ep in replay.episodes()])  # (N, S)
+        state_mean = torch.as_tensor(states.mean(0), dtype=torch.float32)
+        state_std = torch.as_tensor(states.std(0) + 1e-6, dtype=torch.float32)
+        head = torch.nn.Linear(world_model.rssm.feat_dim, states.shape[1])
+        params += list(head.parameters())
+        keys = (*KEYS, "state")
     optimizer = torch.optim.Adam(params, lr=lr, eps=eps)
     losses = []
     for _ in range(updates):
-        data = {k: torch.as_tensor(v) for k, v in replay.sample(batch, length).items()}
+        data = {k: torch.as_tensor(v) for k, v in replay.sample(batch, length, keys=keys).items()}
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-            loss, _, _ = world_model.loss(data)
+            loss, _, post = world_model.loss(data)
+            if head is not None:
+                target = (data["state"] - state_mean) / state_std  # (B, T, S)
+                loss = loss + state_supervision * (head(post.feat).float() - target).pow(2).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.float().backward()
         torch.nn.utils.clip_grad_norm_(params, clip)
@@ -154,7 +194,8 @@ def run_one(job: tuple) -> list[dict]:
     label, overrides, task, background, seed, directory, args = job
     torch.set_num_threads(1)
     directory = Path(directory)
-    cfg = compose([*overrides, f"task={task}", f"seed={seed}"] + list(args.model_overrides))
+    state_supervision, hydra_overrides = split_state_supervision(overrides)
+    cfg = compose([*hydra_overrides, f"task={task}", f"seed={seed}"] + list(args.model_overrides))
     batch, length = cfg.trainer.batch_size, cfg.trainer.batch_length
     if args.quick:
         cfg.model.update(cnn_depth=4, deter=16, stoch=8, hidden=16, reward_units=16)
@@ -167,7 +208,8 @@ def run_one(job: tuple) -> list[dict]:
                                          objective=instantiate(cfg.objective))
     start = time.perf_counter()
     losses = train_world_model(world_model, replay, args.updates, batch, length, cfg.agent.model_lr,
-                               cfg.agent.adam_eps, cfg.agent.grad_clip, cfg.trainer.precision, seed)
+                               cfg.agent.adam_eps, cfg.agent.grad_clip, cfg.trainer.precision, seed,
+                               state_supervision)
     train_seconds = time.perf_counter() - start
     backgrounds = None if background == "none" else (get_source(background), "train", "eval", 64, 512)
     start = time.perf_counter()
@@ -219,7 +261,8 @@ def summarize(rows: list[dict]) -> list[dict]:
 
 
 def table(rows: list[dict]) -> str:
-    """Markdown table: per variant x task, state R² (posterior, prior k=15) clean / natural, and leakage."""
+    """Markdown table: per variant x task, state R² (posterior, prior k=15) clean / natural, the natural state
+    R² on other episodes of the training videos (state_seen), reward R², and leakage."""
     summary = {(s["variant"], s["task"], s["background"], s["target"]): s for s in summarize(rows)}
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     tasks = list(dict.fromkeys(r["task"] for r in rows))
@@ -234,13 +277,15 @@ def table(rows: list[dict]) -> str:
         runs = {(r["seed"], r["final_loss"]) for r in rows if (r["variant"], r["task"], r["background"]) == (v, t, b)}
         return f"{sum(1 for _, loss in runs if not loss < DIVERGED_LOSS)}/{len(runs)}" if runs else "–"
 
-    lines = ["| variant | task | state R² clean | state R² natural | state@15 R² clean | state@15 R² natural "
+    lines = ["| variant | task | state R² clean | state R² natural | state R² natural, training videos "
+             "| state@15 R² clean | state@15 R² natural "
              "| reward R² clean | reward R² natural | leakage R² (background) | diverged runs clean, natural |",
-             "|" + "---|" * 10]
+             "|" + "---|" * 11]
     for t in tasks:
         for v in variants:
             nat = natural[0] if natural else "builtin"
             lines.append(f"| {v} | {t} | {cell(v, t, 'none', 'state')} | {cell(v, t, nat, 'state')} | "
+                         f"{cell(v, t, nat, 'state_seen')} | "
                          f"{cell(v, t, 'none', 'state@15')} | {cell(v, t, nat, 'state@15')} | "
                          f"{cell(v, t, 'none', 'reward')} | {cell(v, t, nat, 'reward')} | "
                          f"{cell(v, t, nat, 'background')} | {diverged(v, t, 'none')}, {diverged(v, t, nat)} |")
@@ -340,7 +385,7 @@ def main(argv: list[str] | None = None) -> None:
     datasets = {(t, b): dataset_dir(args.cache, t, b, args) for t in args.tasks for b in args.backgrounds}
     variants = [parse_variant(v) for v in args.variants]
     for _, overrides in variants:
-        compose(overrides)  # a bad override fails here, before anything runs
+        compose(split_state_supervision(overrides)[1])  # a bad override fails here, before anything runs
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, args.jobs), maxtasksperchild=1) as pool:
         print(f"datasets ({len(datasets)}) in {args.cache}", flush=True)

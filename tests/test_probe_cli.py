@@ -13,7 +13,7 @@ from cli import ROOT, cli_env, read_metrics, train
 
 pytestmark = pytest.mark.slow
 
-TARGETS = {"state", "reward", "state@1", "state@15", "background"}
+TARGETS = {"state", "reward", "state@1", "state@15", "state_seen", "background"}
 
 
 def test_env_reports_the_task_state_and_the_background_frame():
@@ -90,6 +90,8 @@ def test_btrl_probe_on_a_smoke_run_writes_every_target(tmp_path):
         assert results["state@15"]["n_test"] == results["state"]["n_test"] - 4 * 15
         # leakage: first halves of the training episodes fit, second halves score
         assert results["background"]["n_test"] == 4 * (51 - 51 // 2)
+        # state_seen: training episodes 0 and 2 fit, 1 and 3 score
+        assert results["state_seen"]["n_train"] == results["state_seen"]["n_test"] == 2 * 51
         assert all(np.isfinite(r["r2_mean"]) for r in results.values())
     assert "state@15" in proc.stdout and "background" in proc.stdout
     bad = subprocess.run([sys.executable, "-m", "btrl.probe", str(tmp_path / "missing")], cwd=ROOT, env=cli_env(),

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from btrl.analysis.probes import action_control, action_history, episode_folds, latent_features, linear_probe
+from btrl.analysis.probes import (action_control, action_history, alternate_episode_probe, episode_folds,
+                                  latent_features, linear_probe)
 
 
 def _episodes(rng: np.random.Generator, n: int, length: int, dims: int) -> tuple[np.ndarray, np.ndarray]:
@@ -147,3 +148,21 @@ def test_action_control_scores_a_state_made_of_recent_actions_and_not_one_made_o
     assert forgetful["feature"] == "actions@8" and forgetful["r2_mean"] > 0.95
     assert action_control(episodes(6, False), episodes(3, False), window=1)["r2_mean"] < 0.5  # too short
     assert action_control(episodes(6, True), episodes(3, True), window=8)["r2_mean"] < 0.1
+
+
+def test_alternate_episode_probe_reads_a_code_that_only_holds_on_the_videos_it_was_fitted_on():
+    # Features = the state through a per-video linear map: the map of the training videos holds for every
+    # training episode (alternate halves: R² near 1), the eval videos' map is another (the main probe fails).
+    rng = np.random.default_rng(3)
+    seen_map, new_map = rng.normal(size=(3, 12)), rng.normal(size=(3, 12))
+    states = [np.cumsum(rng.normal(size=(80, 3)), 0) for _ in range(8)]
+    seen = [y @ seen_map + 0.05 * rng.normal(size=(80, 12)) for y in states[:6]]
+    new = [y @ new_map for y in states[6:]]
+    result = alternate_episode_probe(seen, states[:6])
+    assert result["r2_mean"] > 0.95 and result["n_train"] == 240 and result["n_test"] == 240
+    x_fit, y_fit = np.concatenate(seen), np.concatenate(states[:6])
+    across = linear_probe(x_fit, y_fit, np.concatenate(new), np.concatenate(states[6:]),
+                          train_groups=np.repeat(np.arange(6), 80))
+    assert across["r2_mean"] < 0.5
+    with pytest.raises(ValueError, match=">= 4 episodes"):
+        alternate_episode_probe(seen[:3], states[:3])

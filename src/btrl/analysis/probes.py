@@ -6,6 +6,10 @@
 
     state      the task's state vector (dm_control's observation) from the posterior feature
     state@k    the same from the prior feature k steps open-loop (the actor plans on these)
+    state_seen the state again, but fitted on half of the training episodes and scored on the other half:
+               the same videos behind other episodes. Against `state` (scored on the eval videos) it tells
+               a latent that reads the agent only through footage it was trained on from one that ignores
+               the footage; with >= 4 training episodes
     reward     the reward from the posterior feature
     background an 8 x 8 grey copy of the background frame alone, from the posterior feature (leakage:
                high R² means the latent spends capacity on the distractor); natural backgrounds only.
@@ -174,6 +178,20 @@ def background_targets(episode: dict[str, np.ndarray], source, split: str, size:
     return out
 
 
+def alternate_episode_probe(features: Sequence[np.ndarray], targets: Sequence[np.ndarray]) -> dict:
+    """linear_probe fitted on episodes 0, 2, 4, ... and scored on 1, 3, 5, ... of one set (>= 4 episodes).
+
+    Both halves come from the same videos, so this asks whether the latent holds the target behind footage
+    it was trained on; the main probe's test on the eval videos asks whether that survives new footage.
+    """
+    if len(features) != len(targets) or len(features) < 4:
+        raise ValueError(f"need >= 4 episodes with one target each, got {len(features)} and {len(targets)}")
+    x_fit, groups = _stack(features[0::2])
+    x_test, _ = _stack(features[1::2])
+    return linear_probe(x_fit, np.concatenate(targets[0::2]), x_test, np.concatenate(targets[1::2]),
+                        train_groups=groups)
+
+
 # ------------------------------------------------------------------------------------------ the benchmark
 def _stack(parts: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Concatenate per-episode arrays; also return the episode id of every row (the CV groups)."""
@@ -183,7 +201,8 @@ def _stack(parts: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 def probe_world_model(world_model: torch.nn.Module, train_episodes: Sequence[dict], test_episodes: Sequence[dict],
                       horizons: Sequence[int] = (1, 15), backgrounds: tuple | None = None) -> dict[str, dict]:
-    """Every probe: {'state', 'state@k', 'reward'[, 'background']} -> linear_probe's dict (+ 'feature').
+    """Every probe: {'state', 'state@k', 'reward'[, 'state_seen'][, 'background']} -> linear_probe's dict
+    (+ 'feature'); 'state_seen' with >= 4 training episodes.
 
     backgrounds: (source, train split, test split, env size, cache_mb) to score leakage (on the training
     episodes: first halves fit, second halves score); None on clean runs.
@@ -213,6 +232,9 @@ def probe_world_model(world_model: torch.nn.Module, train_episodes: Sequence[dic
     for k in horizons:
         # prior@k rows are t = k..L-1: the targets of those steps.
         results[f"state@{k}"] = fit(f"prior@{k}", {s: [ep["state"][k:] for ep in episodes[s]] for s in episodes})
+    if len(train_episodes) >= 4:  # two per half at least: the penalty is cross-validated over episodes
+        results["state_seen"] = {"feature": "posterior", **alternate_episode_probe(
+            feats["train"]["posterior"], [ep["state"] for ep in train_episodes])}
     if backgrounds is not None:
         # Leakage asks whether the latent keeps the distractor, not whether a pixel decoder generalises to footage
         # it has never seen (a handful of eval videos would make that a different, noisier question). So it is
