@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from cli import ROOT, cli_env, read_metrics, train
+from btrl.envs.backgrounds import list_videos
 
 pytestmark = pytest.mark.slow
 
@@ -92,6 +93,10 @@ def test_btrl_probe_on_a_smoke_run_writes_every_target(tmp_path):
         assert results["background"]["n_test"] == 4 * (51 - 51 // 2)
         # state_seen: training episodes 0 and 2 fit, 1 and 3 score
         assert results["state_seen"]["n_train"] == results["state_seen"]["n_test"] == 2 * 51
+        # per-video R²: the state on the eval videos, state_seen on the training videos
+        assert results["state"]["r2_by_group"] and set(results["state"]["r2_by_group"]) <= set(
+            list_videos("builtin", "eval"))
+        assert set(results["state_seen"]["r2_by_group"]) <= set(list_videos("builtin", "train"))
         assert all(np.isfinite(r["r2_mean"]) for r in results.values())
     assert "state@15" in proc.stdout and "background" in proc.stdout
     bad = subprocess.run([sys.executable, "-m", "btrl.probe", str(tmp_path / "missing")], cwd=ROOT, env=cli_env(),

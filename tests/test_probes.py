@@ -166,3 +166,21 @@ def test_alternate_episode_probe_reads_a_code_that_only_holds_on_the_videos_it_w
     assert across["r2_mean"] < 0.5
     with pytest.raises(ValueError, match=">= 4 episodes"):
         alternate_episode_probe(seen[:3], states[:3])
+
+
+def test_r2_by_group_scores_each_video_of_the_test_set_with_the_same_probe():
+    # Test rows from two "videos": on one the features hold the target as in training, on the other they are
+    # noise. The per-group R² tells them apart; the pooled R² sits between.
+    rng = np.random.default_rng(4)
+    y_train, groups = _episodes(rng, 6, 100, 2)
+    mix = rng.normal(size=(2, 8))
+    y_test, _ = _episodes(rng, 2, 100, 2)
+    x_test = np.vstack([y_test[:100] @ mix, rng.normal(size=(100, 8)) * 5])
+    labels = np.array(["rocket"] * 100 + ["coffee"] * 100)
+    result = linear_probe(y_train @ mix, y_train, x_test, y_test, train_groups=groups, test_groups=labels)
+    by_video = result["r2_by_group"]
+    assert list(by_video) == ["rocket", "coffee"]
+    assert by_video["rocket"] > 0.95 and by_video["coffee"] < 0.2
+    assert by_video["coffee"] < result["r2_mean"] < by_video["rocket"]
+    with pytest.raises(ValueError, match="labels"):
+        linear_probe(y_train @ mix, y_train, x_test, y_test, test_groups=labels[:10])

@@ -119,6 +119,9 @@ def format_table(results_by_policy: dict[str, dict[str, dict]]) -> str:
             low = "n/a" if not scored else f"{min(scored):.3f}"
             lines.append(f"{policy:<8} {target:<12} {r['feature']:<10} {mean:>8} {low:>7} {len(r['r2']):>5} "
                          f"{len(r['skipped']):>7} {np.mean(r['target_std']):>18.3f}")
+            if len(r.get("r2_by_group", {})) > 1:  # which footage hides the target
+                lines.append(f"{'':<8}   by video: " + ", ".join(f"{video} {v:.3f}"
+                                                                for video, v in r["r2_by_group"].items()))
     return "\n".join(lines)
 
 

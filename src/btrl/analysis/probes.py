@@ -52,8 +52,13 @@ def _as_2d(y: np.ndarray) -> np.ndarray:
 
 
 def linear_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray,
-                 train_groups: np.ndarray | None = None, alphas: Sequence[float] = ALPHAS) -> dict:
+                 train_groups: np.ndarray | None = None, alphas: Sequence[float] = ALPHAS,
+                 test_groups: np.ndarray | None = None) -> dict:
     """Ridge probe train -> test: {'r2': per target dim (None where skipped), 'r2_mean', 'skipped', ...}.
+
+    test_groups (one label per test row, e.g. the background video): also 'r2_by_group', the same fitted
+    probe's mean R² on each group's rows alone (against that group's own mean), to see which footage hides
+    the target.
 
     Features and targets are standardised with the training set's statistics; the penalty is chosen by
     cross-validation on the training set alone, folds by `train_groups` (episode ids) so that the frames of
@@ -89,9 +94,23 @@ def linear_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, t
     ss_tot = ((test_y - test_mean) ** 2).sum(0)
     r2 = [None if i in skipped else float(1 - ss_res[i] / ss_tot[i]) for i in range(test_y.shape[1])]
     scored = [v for v in r2 if v is not None]
-    return {"r2": r2, "r2_mean": float(np.mean(scored)) if scored else None, "skipped": skipped,
-            "alpha": float(model.alpha_), "n_train": len(train_x), "n_test": len(test_x),
-            "target_std": [float(s) for s in test_std]}
+    result = {"r2": r2, "r2_mean": float(np.mean(scored)) if scored else None, "skipped": skipped,
+              "alpha": float(model.alpha_), "n_train": len(train_x), "n_test": len(test_x),
+              "target_std": [float(s) for s in test_std]}
+    if test_groups is not None:
+        test_groups = np.asarray(test_groups)
+        if len(test_groups) != len(test_y):
+            raise ValueError(f"test_groups has {len(test_groups)} labels for {len(test_y)} test rows")
+        result["r2_by_group"] = {}
+        for group in dict.fromkeys(test_groups.tolist()):
+            rows = test_groups == group
+            y, p = test_y[rows], pred[rows]
+            keep = (y.std(0) >= MIN_TEST_STD * np.maximum(1.0, np.abs(y.mean(0)))) & ~np.isin(
+                np.arange(y.shape[1]), skipped)
+            if keep.any():
+                res, tot = ((y - p) ** 2).sum(0)[keep], ((y - y.mean(0)) ** 2).sum(0)[keep]
+                result["r2_by_group"][str(group)] = float(np.mean(1 - res / tot))
+    return result
 
 
 # ------------------------------------------------------------------------------------------ the latent side
@@ -178,18 +197,28 @@ def background_targets(episode: dict[str, np.ndarray], source, split: str, size:
     return out
 
 
-def alternate_episode_probe(features: Sequence[np.ndarray], targets: Sequence[np.ndarray]) -> dict:
+def alternate_episode_probe(features: Sequence[np.ndarray], targets: Sequence[np.ndarray],
+                            test_groups: np.ndarray | None = None) -> dict:
     """linear_probe fitted on episodes 0, 2, 4, ... and scored on 1, 3, 5, ... of one set (>= 4 episodes).
 
     Both halves come from the same videos, so this asks whether the latent holds the target behind footage
     it was trained on; the main probe's test on the eval videos asks whether that survives new footage.
+    test_groups: labels of the scored rows (episodes 1, 3, 5, ... stacked), for 'r2_by_group'.
     """
     if len(features) != len(targets) or len(features) < 4:
         raise ValueError(f"need >= 4 episodes with one target each, got {len(features)} and {len(targets)}")
     x_fit, groups = _stack(features[0::2])
     x_test, _ = _stack(features[1::2])
     return linear_probe(x_fit, np.concatenate(targets[0::2]), x_test, np.concatenate(targets[1::2]),
-                        train_groups=groups)
+                        train_groups=groups, test_groups=test_groups)
+
+
+def _videos(episodes: Sequence[dict], lengths: Sequence[int]) -> np.ndarray | None:
+    """The background video of each feature row (the last `length` steps of each episode); None if clean."""
+    if not all("video" in ep for ep in episodes):
+        return None
+    return np.concatenate([np.asarray(ep["video"]).astype(str)[len(ep["video"]) - n:]
+                           for ep, n in zip(episodes, lengths)])
 
 
 # ------------------------------------------------------------------------------------------ the benchmark
@@ -220,21 +249,24 @@ def probe_world_model(world_model: torch.nn.Module, train_episodes: Sequence[dic
         world_model.train(was_training)
     episodes = {"train": train_episodes, "test": test_episodes}
 
-    def fit(feature: str, targets: dict[str, list[np.ndarray]]) -> dict:
+    def fit(feature: str, targets: dict[str, list[np.ndarray]], by_video: bool = False) -> dict:
         x_train, groups = _stack(feats["train"][feature])
         x_test, _ = _stack(feats["test"][feature])
+        videos = _videos(test_episodes, [len(f) for f in feats["test"][feature]]) if by_video else None
         result = linear_probe(x_train, np.concatenate(targets["train"]), x_test, np.concatenate(targets["test"]),
-                              train_groups=groups)
+                              train_groups=groups, test_groups=videos)
         return {"feature": feature, **result}
 
-    results = {"state": fit("posterior", {s: [ep["state"] for ep in episodes[s]] for s in episodes}),
+    results = {"state": fit("posterior", {s: [ep["state"] for ep in episodes[s]] for s in episodes}, True),
                "reward": fit("posterior", {s: [ep["reward"] for ep in episodes[s]] for s in episodes})}
     for k in horizons:
         # prior@k rows are t = k..L-1: the targets of those steps.
         results[f"state@{k}"] = fit(f"prior@{k}", {s: [ep["state"][k:] for ep in episodes[s]] for s in episodes})
     if len(train_episodes) >= 4:  # two per half at least: the penalty is cross-validated over episodes
+        posterior = feats["train"]["posterior"]
         results["state_seen"] = {"feature": "posterior", **alternate_episode_probe(
-            feats["train"]["posterior"], [ep["state"] for ep in train_episodes])}
+            posterior, [ep["state"] for ep in train_episodes],
+            _videos(train_episodes[1::2], [len(f) for f in posterior[1::2]]))}
     if backgrounds is not None:
         # Leakage asks whether the latent keeps the distractor, not whether a pixel decoder generalises to footage
         # it has never seen (a handful of eval videos would make that a different, noisier question). So it is
