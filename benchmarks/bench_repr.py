@@ -223,7 +223,8 @@ def run_one(job: tuple) -> list[dict]:
                      "r2": r["r2"], "skipped": r["skipped"], "alpha": r["alpha"],
                      "target_std": r["target_std"], "n_train": r["n_train"], "n_test": r["n_test"],
                      "updates": args.updates, "final_loss": float(np.mean(losses[-20:])),
-                     "train_seconds": train_seconds, "probe_seconds": probe_seconds})
+                     "train_seconds": train_seconds, "probe_seconds": probe_seconds,
+                     **({"r2_by_video": r["r2_by_group"]} if "r2_by_group" in r else {})})
     print(f"  {label:<14} {task:<17} {background:<8} seed {seed}: "
           + "  ".join(f"{r['target']} {r['r2_mean']:.2f}" for r in rows if r["r2_mean"] is not None)
           + f"  ({train_seconds:.0f} s train)", flush=True)

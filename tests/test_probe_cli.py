@@ -125,6 +125,10 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
     for variant in ("dreamer", "cvrl"):
         assert {(variant, "none", t) for t in TARGETS - {"background"}} <= keys
         assert (variant, "builtin", "background") in keys and (variant, "none", "background") not in keys
+    natural_state = [r for r in report["rows"] if r["background"] == "builtin" and r["target"] == "state"
+                     and not r["variant"].startswith("actions@")]
+    assert natural_state and all(set(r["r2_by_video"]) <= set(list_videos("builtin", "eval"))
+                                 for r in natural_state)
     assert figure.stat().st_size > 10_000
     assert "| dreamer | cartpole_swingup |" in proc.stdout
     controls = [r for r in report["rows"] if r["variant"] == "actions@3"]
