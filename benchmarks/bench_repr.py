@@ -284,6 +284,8 @@ def table(rows: list[dict]) -> str:
              "|" + "---|" * 11]
     for t in tasks:
         for v in variants:
+            if not any(key[:2] == (v, t) for key in summary):  # a variant run on other tasks only
+                continue
             nat = natural[0] if natural else "builtin"
             lines.append(f"| {v} | {t} | {cell(v, t, 'none', 'state')} | {cell(v, t, nat, 'state')} | "
                          f"{cell(v, t, nat, 'state_seen')} | "
