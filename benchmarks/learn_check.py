@@ -140,14 +140,20 @@ def run_seconds(run_dir: Path) -> float:
 
 
 # ------------------------------------------------------------------------------------ random baseline
-def eval_config(experiment: str, background: str, extra: list[str]) -> DictConfig:
-    """The config a run of the check would have (its eval env is what the random policy is scored on)."""
+def eval_config(experiment: str, background: str, extra: list[str], objective: str | None = None,
+                behavior: str | None = None) -> DictConfig:
+    """The config a run of the check would have (its eval env is what the random policy is scored on).
+
+    objective / behavior: the groups of one of the runs, so that an --extra override of a key only that
+    group has (e.g. behavior.actor_grad of dreamer_v3) composes here as it does for the run.
+    """
     from hydra import compose, initialize_config_dir
 
     import btrl.train  # noqa: F401  (registers the resolvers the config uses)
     from btrl.config_checks import CONF_DIR
 
-    overrides = [f"experiment={experiment}", f"task={TASK}", f"background={background}", *extra]
+    groups = [f"objective={objective}"] * (objective is not None) + [f"behavior={behavior}"] * (behavior is not None)
+    overrides = [f"experiment={experiment}", f"task={TASK}", f"background={background}", *groups, *extra]
     with initialize_config_dir(str(CONF_DIR), version_base="1.3", job_name="learn_check"):
         return compose(config_name="config", overrides=overrides)
 
@@ -351,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     random = {}
     for background in args.background:
-        cfg = eval_config(args.experiment, background, args.extra)
+        cfg = eval_config(args.experiment, background, args.extra, args.objectives[0], args.behaviors[0])
         random[background] = random_baseline(cfg, args.random_episodes, args.random_cache, args.rescore_random)
         entry = random[background]
         print(f"random policy ({background}, {baseline_key(cfg)}): {entry['mean']:.1f} ± {entry['std']:.1f}, "

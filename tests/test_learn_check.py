@@ -109,3 +109,13 @@ def test_threads_per_run_keep_the_callers_setting(monkeypatch):
     assert learn_check.run_threads(args, {"OMP_NUM_THREADS": "1"}, jobs=2) == 3
     with pytest.raises(SystemExit):
         learn_check.parse_args(["--threads", "0"])
+
+
+def test_the_eval_config_takes_an_override_that_only_a_runs_behaviour_has():
+    # behavior.actor_grad exists in dreamer_v3 only: the check's random baseline composes with a run's groups.
+    cfg = learn_check.eval_config("smoke", "none", ["behavior.actor_grad=backprop"], "dreamer", "dreamer_v3")
+    assert cfg.behavior.actor_grad == "backprop" and cfg.objective._target_.endswith("ReconstructionObjective")
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException):
+        learn_check.eval_config("smoke", "none", ["behavior.actor_grad=backprop"])  # dreamer_v1 has no such key
