@@ -20,7 +20,7 @@ figures/representation.png.
   python benchmarks/bench_repr.py                      # the default grid (README table)
   python benchmarks/bench_repr.py --quick              # tiny grid, seconds (used by the tests)
   python benchmarks/bench_repr.py --variants dreamer "btrl_prior:objective=btrl,objective.target=prior"
-  python benchmarks/bench_repr.py --variants "oracle:objective=none,state_supervision=1"   # the ceiling
+  python benchmarks/bench_repr.py --variants "oracle_w10:objective=none,state_supervision=10"   # the ceiling
   python benchmarks/bench_repr.py --append ...         # add rows to the existing results file
   python benchmarks/bench_repr.py --report-only --append --controls 15 50   # + the action-history controls
 

@@ -152,8 +152,9 @@ def eval_config(experiment: str, background: str, extra: list[str], objective: s
     import btrl.train  # noqa: F401  (registers the resolvers the config uses)
     from btrl.config_checks import CONF_DIR
 
-    groups = [f"objective={objective}"] * (objective is not None) + [f"behavior={behavior}"] * (behavior is not None)
-    overrides = [f"experiment={experiment}", f"task={TASK}", f"background={background}", *groups, *extra]
+    groups = {"objective": objective, "behavior": behavior}
+    overrides = [f"experiment={experiment}", f"task={TASK}", f"background={background}",
+                 *(f"{group}={name}" for group, name in groups.items() if name is not None), *extra]
     with initialize_config_dir(str(CONF_DIR), version_base="1.3", job_name="learn_check"):
         return compose(config_name="config", overrides=overrides)
 

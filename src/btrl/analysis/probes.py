@@ -88,15 +88,11 @@ def linear_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, t
     folds = episode_folds(np.asarray(train_groups)) if train_groups is not None else None
     model = RidgeCV(alphas=tuple(alphas), cv=folds).fit(scaler.transform(train_x), (train_y - y_mean) / y_std)
     pred = model.predict(scaler.transform(test_x)).reshape(test_y.shape) * y_std + y_mean
-    test_mean, test_std = test_y.mean(0), test_y.std(0)
-    skipped = [int(i) for i in np.flatnonzero(test_std < MIN_TEST_STD * np.maximum(1.0, np.abs(test_mean)))]
-    ss_res = ((test_y - pred) ** 2).sum(0)
-    ss_tot = ((test_y - test_mean) ** 2).sum(0)
-    r2 = [None if i in skipped else float(1 - ss_res[i] / ss_tot[i]) for i in range(test_y.shape[1])]
+    r2, skipped = _r2_per_dim(test_y, pred)
     scored = [v for v in r2 if v is not None]
     result = {"r2": r2, "r2_mean": float(np.mean(scored)) if scored else None, "skipped": skipped,
               "alpha": float(model.alpha_), "n_train": len(train_x), "n_test": len(test_x),
-              "target_std": [float(s) for s in test_std]}
+              "target_std": [float(s) for s in test_y.std(0)]}
     if test_groups is not None:
         test_groups = np.asarray(test_groups)
         if len(test_groups) != len(test_y):
@@ -104,13 +100,18 @@ def linear_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, t
         result["r2_by_group"] = {}
         for group in dict.fromkeys(test_groups.tolist()):
             rows = test_groups == group
-            y, p = test_y[rows], pred[rows]
-            keep = (y.std(0) >= MIN_TEST_STD * np.maximum(1.0, np.abs(y.mean(0)))) & ~np.isin(
-                np.arange(y.shape[1]), skipped)
-            if keep.any():
-                res, tot = ((y - p) ** 2).sum(0)[keep], ((y - y.mean(0)) ** 2).sum(0)[keep]
-                result["r2_by_group"][str(group)] = float(np.mean(1 - res / tot))
+            group_r2 = [v for v in _r2_per_dim(test_y[rows], pred[rows])[0] if v is not None]
+            if group_r2:
+                result["r2_by_group"][str(group)] = float(np.mean(group_r2))
     return result
+
+
+def _r2_per_dim(y: np.ndarray, pred: np.ndarray) -> tuple[list[float | None], list[int]]:
+    """R² of `pred` per dim of `y` (N, D) against y's own mean; None (and listed as skipped) where y is constant."""
+    mean, std = y.mean(0), y.std(0)
+    skipped = [int(i) for i in np.flatnonzero(std < MIN_TEST_STD * np.maximum(1.0, np.abs(mean)))]
+    ss_res, ss_tot = ((y - pred) ** 2).sum(0), ((y - mean) ** 2).sum(0)
+    return [None if i in skipped else float(1 - ss_res[i] / ss_tot[i]) for i in range(y.shape[1])], skipped
 
 
 # ------------------------------------------------------------------------------------------ the latent side
