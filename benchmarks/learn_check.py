@@ -29,6 +29,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,15 +81,29 @@ def plan(args: argparse.Namespace, out: Path) -> list[Run]:
 
 
 # ------------------------------------------------------------------------------------------- training
+def run_env(args: argparse.Namespace, environ: Mapping[str, str], jobs: int) -> dict[str, str]:
+    """The environment of each run: this checkout's `src` first on PYTHONPATH, MUJOCO_GL, and with --parallel
+    the torch threads per run.
+
+    PYTHONPATH: every run then trains the code of the checkout the check was started from, even where the
+    virtual environment's editable install points at another (a second worktree sharing one .venv), and a run
+    that starts late in the queue does not pick up edits made elsewhere meanwhile.
+    """
+    env = dict(environ, MUJOCO_GL=environ.get("MUJOCO_GL", "egl"))
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT / "src"), environ.get("PYTHONPATH")) if p)
+    if args.parallel:
+        env["OMP_NUM_THREADS"] = str(run_threads(args, environ, jobs))
+    return env
+
+
 def train(runs: list[Run], args: argparse.Namespace) -> dict[Path, float]:
     """Fresh runs through `python -m btrl.train` (old run directories are removed); seconds per run.
 
     One after another with every core, or with --parallel up to `args.jobs` at once, `run_threads` threads each.
     """
     jobs = max(1, min(args.jobs, len(runs))) if args.parallel else 1
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    env = run_env(args, os.environ, jobs)
     if args.parallel:
-        env["OMP_NUM_THREADS"] = str(run_threads(args, os.environ, jobs))
         print(f"{len(runs)} run(s), up to {jobs} at once, {env['OMP_NUM_THREADS']} torch thread(s) each", flush=True)
     queue, running, seconds = list(runs), {}, {}
     while queue or running:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -119,3 +120,17 @@ def test_the_eval_config_takes_an_override_that_only_a_runs_behaviour_has():
 
     with pytest.raises(ConfigCompositionException):
         learn_check.eval_config("smoke", "none", ["behavior.actor_grad=backprop"])  # dreamer_v1 has no such key
+
+
+def test_runs_import_the_code_of_the_checkout_the_check_started_from(tmp_path):
+    """Even where PYTHONPATH or an editable install names another checkout, a run imports this one's src."""
+    other = tmp_path / "other" / "btrl"
+    other.mkdir(parents=True)
+    (other / "__init__.py").write_text("")
+    args = learn_check.parse_args(["--parallel", "--jobs", "2", "--threads", "1"])
+    env = learn_check.run_env(args, dict(cli_env(), PYTHONPATH=str(other.parent)), jobs=2)
+    assert env["PYTHONPATH"].split(os.pathsep) == [str(ROOT / "src"), str(other.parent)]
+    assert env["OMP_NUM_THREADS"] == "1"
+    proc = subprocess.run([sys.executable, "-c", "import btrl; print(btrl.__file__)"], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, check=True)
+    assert Path(proc.stdout.strip()) == ROOT / "src" / "btrl" / "__init__.py"
