@@ -116,14 +116,15 @@ def test_probe_callback_logs_r2_next_to_the_returns(tmp_path):
 def test_bench_repr_quick_runs_end_to_end(tmp_path):
     out, figure = tmp_path / "repr.json", tmp_path / "repr.png"
     proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
-                           "--variants", "dreamer", "--cache", str(tmp_path / "data"), "--out", str(out),
+                           "--variants", "dreamer", "cvrl", "--cache", str(tmp_path / "data"), "--out", str(out),
                            "--figure", str(figure), "--jobs", "1", "--controls", "3"],
                           cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(out.read_text())
     keys = {(r["variant"], r["background"], r["target"]) for r in report["rows"]}
-    assert {("dreamer", "none", t) for t in TARGETS - {"background"}} <= keys
-    assert ("dreamer", "builtin", "background") in keys and ("dreamer", "none", "background") not in keys
+    for variant in ("dreamer", "cvrl"):
+        assert {(variant, "none", t) for t in TARGETS - {"background"}} <= keys
+        assert (variant, "builtin", "background") in keys and (variant, "none", "background") not in keys
     natural_state = [r for r in report["rows"] if r["background"] == "builtin" and r["target"] == "state"
                      and not r["variant"].startswith("actions@")]
     assert natural_state and all(set(r["r2_by_video"]) <= set(list_videos("builtin", "eval"))
