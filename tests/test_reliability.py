@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -252,8 +253,10 @@ def losses(run_dir: Path) -> list[dict]:
 @pytest.mark.slow
 def test_same_seed_same_losses_and_returns_and_a_torn_resume(tmp_path):
     runs = [tmp_path / "a", tmp_path / "b"]
-    for run_dir in runs:
-        train("experiment=smoke", "trainer.steps=300", f"hydra.run.dir={run_dir}")
+    # Side by side (one torch thread each, as cli_env sets): half the wall time on two cores, same numbers.
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        list(pool.map(lambda run_dir: train("experiment=smoke", "trainer.steps=300", f"hydra.run.dir={run_dir}"),
+                      runs))
     a, b = losses(runs[0]), losses(runs[1])
     assert any("loss/model" in m for m in a) and any("eval/return" in m for m in a)
     assert a == b  # every loss, metric and evaluation return, exactly
