@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 from collections.abc import Callable
 
 RESULTS = Path(__file__).resolve().parent / "results.json"
+# A benchmark measures the checkout it lives in: this checkout's src goes first on sys.path (spawned workers
+# inherit sys.path), ahead of an editable install or a PYTHONPATH that names another checkout — a long run
+# started from a frozen worktree must not pick up main's code as main moves on.
+SRC = Path(__file__).resolve().parents[1] / "src"
+if sys.path[:1] != [str(SRC)]:
+    sys.path.insert(0, str(SRC))
 
 
 def time_repeats(fn: Callable[[], object], repeats: int, warmup: int = 1) -> list[float]:

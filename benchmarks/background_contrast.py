@@ -22,7 +22,9 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import _common  # noqa: E402,F401  (this checkout's src first on sys.path)
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 

@@ -39,7 +39,9 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import _common  # noqa: E402,F401  (this checkout's src first on sys.path, also for the spawned workers)
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -32,3 +32,23 @@ def test_cpu_update_and_run_rows_quick(monkeypatch):
     assert phases["update"] > 0 and phases["collect"] > 0 and phases["evaluate"] > 0
     assert phases["other"] >= 0
     assert sum(v for k, v in phases.items() if k != "wall") == pytest.approx(phases["wall"])
+
+
+def test_benchmarks_import_the_code_of_their_own_checkout(tmp_path):
+    """A decoy btrl on PYTHONPATH (another checkout) loses to this checkout's src, in bench_repr's spawned
+    workers too: a long benchmark started from a frozen worktree measures that worktree's code."""
+    import subprocess
+
+    from cli import cli_env
+
+    root = Path(__file__).resolve().parents[1]
+    decoy = tmp_path / "other" / "btrl"
+    decoy.mkdir(parents=True)
+    (decoy / "__init__.py").write_text("")
+    script = ("import multiprocessing as mp, sys; sys.path.insert(0, sys.argv[1]); import bench_repr, btrl; "
+              "print(btrl.__file__); "
+              "print(mp.get_context('spawn').Pool(1).apply(eval, (\"__import__('btrl').__file__\",)))")
+    proc = subprocess.run([sys.executable, "-c", script, str(root / "benchmarks")], cwd=tmp_path, text=True,
+                          capture_output=True, check=True, env=dict(cli_env(), PYTHONPATH=str(decoy.parent)))
+    here = str(root / "src" / "btrl" / "__init__.py")
+    assert proc.stdout.split() == [here, here]
