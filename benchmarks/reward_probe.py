@@ -2,8 +2,9 @@
 
 Trains a fresh world model (conf/model/<size>, conf/objective/<objective>, `--model` settings) per objective on
 the episodes of a run and prints, every `--every` updates, the reward head's mean absolute error on the training
-batch and on fixed held-out batches next to the error of predicting each batch's mean: while the two are equal,
-the reward head has learned nothing and the actor is optimising a flat reward model. The last column is the
+batch and on fixed batches from held-out episodes (every `--held-out-every`-th episode, never trained on) next
+to the error of predicting each batch's mean: while the two are equal, the reward head has learned nothing and
+the actor is optimising a flat reward model. The last column is the
 batch's mean KL(posterior || prior); the KL term only has a gradient on batches where it exceeds the free nats
 (`--free-nats`). The summary gives, per objective, the first update whose held-out error is below
 `--threshold` (0.8) x the batch mean's ("learned at"), or "never".
@@ -162,6 +163,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--every", type=int, default=50)
     parser.add_argument("--eval-batches", type=int, default=4,
                         help="held-out batches (drawn once, the same for every objective) the error is read on")
+    parser.add_argument("--held-out-every", type=int, default=5, metavar="K",
+                        help="every K-th episode (or the newest, with fewer than K) is held out: the eval batches "
+                             "come from those, training from the others")
     parser.add_argument("--threshold", type=float, default=0.8,
                         help="learned = held-out MAE below this fraction of the batch-mean predictor's")
     parser.add_argument("--head", default="posterior", choices=["posterior", "embed"],
@@ -182,15 +186,26 @@ def main(argv: list[str] | None = None) -> list[dict]:
     except ValueError:
         parser.error("--model takes KEY=VALUE")
 
+    if args.held_out_every < 2:
+        parser.error("--held-out-every must be at least 2 (one episode in K held out)")
     torch.set_num_threads(args.threads)
     replay = EpisodeReplay(args.episodes, capacity_frames=10**9, seed=args.seed)
-    if replay.load() == 0:
-        parser.error(f"no episodes in {args.episodes}")
-    if not replay.has_sequences(args.length):
-        parser.error(f"no episode in {args.episodes} is {args.length} steps long (--length)")
+    indices = replay.episode_indices()
+    if len(indices) < 2:
+        parser.error(f"{args.episodes} holds {len(indices)} episode(s): at least 2 are needed, one to hold out")
+    # Held out by position, spread over the run (early and late policies alike), the same for every objective.
+    held_out = set(indices[args.held_out_every - 1::args.held_out_every] or indices[-1:])
+    if replay.load(select=lambda i: i not in held_out) == 0:
+        parser.error(f"no readable training episodes in {args.episodes}")
+    held_out_replay = EpisodeReplay(args.episodes, capacity_frames=10**9, seed=args.seed + 1000)
+    if held_out_replay.load(select=held_out.__contains__) == 0:
+        parser.error(f"no readable held-out episodes in {args.episodes}")
+    for name, part in (("training", replay), ("held-out", held_out_replay)):
+        if not part.has_sequences(args.length):
+            parser.error(f"no {name} episode in {args.episodes} is {args.length} steps long (--length)")
     sample = replay.sample(1, 1)
     action_dim, image = int(sample["action"].shape[-1]), int(sample["obs"].shape[-2])
-    print(f"{replay}")
+    print(f"training: {replay}\nheld out (every {args.held_out_every}th episode): {held_out_replay}")
     if args.grad_norms:
         for objective in args.objectives:
             wm = configured_model(objective, args, action_dim, image)
@@ -200,9 +215,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 batch = {k: torch.as_tensor(v) for k, v in replay.sample(args.batch, args.length).items()}
                 print("  " + "  ".join(f"{k} {v:.3g}" for k, v in grad_norms(wm, batch).items()))
         return []
-    # A draw of its own, fixed for every objective (windows may come from the training episodes).
-    replay.reseed(args.seed + 1000)
-    eval_batches = [{k: torch.as_tensor(v) for k, v in replay.sample(args.batch, args.length).items()}
+    # Drawn once from the held-out episodes, the same for every objective.
+    eval_batches = [{k: torch.as_tensor(v) for k, v in held_out_replay.sample(args.batch, args.length).items()}
                     for _ in range(args.eval_batches)]
     results = [probe_objective(objective, replay, eval_batches, args, action_dim, image)
                for objective in args.objectives]

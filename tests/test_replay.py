@@ -118,6 +118,19 @@ def test_capacity_evicts_oldest_first_and_load_keeps_newest(tmp_path):
     assert everything.load() == 5 and everything.num_frames == 55
 
 
+def test_load_select_reads_one_side_of_a_split(tmp_path):
+    writer = EpisodeReplay(tmp_path)
+    for i in range(6):
+        writer.add_episode(make_episode(i, 10))
+    assert writer.episode_indices() == list(range(6))
+    held_out = EpisodeReplay(tmp_path, capacity_frames=1000)
+    assert held_out.load(select=lambda i: i % 3 == 2) == 2
+    assert set(np.unique(held_out.sample(64, 3)["obs"])) == {2, 5}
+    training = EpisodeReplay(tmp_path, capacity_frames=22)  # capacity counts the selected episodes only
+    assert training.load(select=lambda i: i % 3 != 2) == 2
+    assert set(np.unique(training.sample(64, 3)["obs"])) == {3, 4}
+
+
 def test_an_episode_longer_than_capacity_is_still_kept(tmp_path):
     replay = EpisodeReplay(tmp_path, capacity_frames=5)
     replay.add_episode(make_episode(0, 3))

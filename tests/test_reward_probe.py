@@ -77,8 +77,34 @@ def test_every_objective_and_model_setting_builds(tmp_path):
 def test_bad_input_is_refused(tmp_path):
     with pytest.raises(SystemExit):
         _probe(tmp_path / "empty", "--updates", "1")
-    episodes = _replay(tmp_path / "short", learnable=True, episodes=1, length=5)
+    with pytest.raises(SystemExit):  # one episode: nothing left to train on once it is held out
+        _probe(_replay(tmp_path / "one", learnable=True, episodes=1), "--updates", "1")
+    episodes = _replay(tmp_path / "short", learnable=True, episodes=2, length=5)
     with pytest.raises(SystemExit):
         _probe(episodes, "--updates", "1")  # no episode is 8 steps long
     with pytest.raises(SystemExit):
+        _probe(episodes, "--length", "4", "--held-out-every", "1")
+    with pytest.raises(SystemExit):
         _probe(episodes, "--length", "4", "--model", "kl_balance")
+
+
+@pytest.mark.parametrize("count, held_out", [(11, {4, 9}), (3, {2})])
+def test_the_eval_batches_come_from_episodes_it_never_trains_on(tmp_path, monkeypatch, count, held_out):
+    """Every 5th episode is held out (the newest, with fewer than 5); training draws only from the others."""
+    directory = _replay(tmp_path / "marked", learnable=True, episodes=count)
+    for i, path in enumerate(sorted(directory.glob("*.npz"))):  # each episode's actions carry its index
+        with np.load(path) as data:
+            episode = dict(data)
+        episode["action"][:] = i
+        np.savez(path, **episode)
+    seen = {}
+
+    def capture(objective, replay, eval_batches, args, action_dim, image):
+        seen["eval"] = {int(a) for b in eval_batches for a in b["action"].flatten()}
+        seen["train"] = {int(a) for _ in range(200) for a in replay.sample(8, 8)["action"].flatten()}
+        return {"objective": objective, "learned_at": None, "best_ratio": 1.0, "final_ratio": 1.0, "seconds": 0}
+
+    monkeypatch.setattr(reward_probe, "probe_objective", capture)
+    _probe(directory, "--objectives", "none", "--updates", "1")
+    assert seen["eval"] == held_out
+    assert seen["train"] == set(range(count)) - held_out

@@ -25,6 +25,7 @@ import re
 import time
 import warnings
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -187,11 +188,12 @@ class EpisodeReplay:
         return path
 
     # ------------------------------------------------------------------------------------------- reading
-    def load(self) -> int:
+    def load(self, select: Callable[[int], bool] | None = None) -> int:
         """Refill the cache from the folder's episode files, newest first, within capacity; returns the count.
 
-        Torn or corrupt files are skipped with a warning naming them; leftover temporary files from an
-        interrupted write are ignored (with one warning).
+        `select`: only the files whose episode index (see `episode_indices`) it accepts, e.g. one side of a
+        split into training and held-out episodes. Torn or corrupt files are skipped with a warning naming
+        them; leftover temporary files from an interrupted write are ignored (with one warning).
         """
         leftovers = sorted(p.name for p in self.directory.iterdir() if is_temporary(p))
         if leftovers:
@@ -201,6 +203,8 @@ class EpisodeReplay:
         newest_first: list[dict[str, np.ndarray]] = []
         frames = 0
         for path in reversed(self._episode_files()):
+            if select is not None and not select(self._index_of(path)):
+                continue
             known = self._length_of(path)
             if newest_first and known is not None and frames + known > self.capacity_frames:
                 break
@@ -217,6 +221,10 @@ class EpisodeReplay:
         for ep in reversed(newest_first):
             self._append(ep)
         return len(newest_first)
+
+    def episode_indices(self) -> list[int]:
+        """The indices of the folder's episode files, oldest first (the numbers `load(select=...)` sees)."""
+        return [self._index_of(p) for p in self._episode_files()]
 
     def episodes(self) -> list[dict[str, np.ndarray]]:
         """The cached episodes, oldest first (the arrays themselves: do not modify them)."""
