@@ -29,6 +29,9 @@ agent:
   adam_eps: 1.0e-7  # the Keras default Dreamer used
   grad_clip: 100.0
   expl_noise: 0.3
+  # β of the exploring actions' noise spectrum (btrl/noise.py): 0 white, a fresh draw every step (Dreamer);
+  # 1 pink (Eberhard et al. 2023), draws that persist long enough to swing cartpole's pole up.
+  noise_color: 0.0
   # torch.compile the RSSM filter step and the imagination step (seconds to compile, eager if it fails).
   compile: false
   compile_mode: null  # on CUDA, reduce-overhead adds CUDA graphs

@@ -29,8 +29,8 @@ class Agent(nn.Module):
 
     def __init__(self, world_model: nn.Module, behavior: ActorCritic, model_lr: float = 6e-4,
                  actor_lr: float = 8e-5, critic_lr: float = 8e-5, adam_eps: float = 1e-7,
-                 grad_clip: float = 100.0, expl_noise: float = 0.3, compile: bool = False,
-                 compile_mode: str | None = None):
+                 grad_clip: float = 100.0, expl_noise: float = 0.3, noise_color: float = 0.0,
+                 compile: bool = False, compile_mode: str | None = None):
         super().__init__()
         for name, value in {"agent.model_lr": model_lr, "agent.actor_lr": actor_lr,
                             "agent.critic_lr": critic_lr, "agent.grad_clip": grad_clip}.items():
@@ -38,10 +38,14 @@ class Agent(nn.Module):
                 raise ConfigError(f"{name} must be positive, got {value}")
         if expl_noise < 0:
             raise ConfigError(f"agent.expl_noise must be >= 0, got {expl_noise}")
+        if not 0 <= noise_color <= 2:
+            raise ConfigError(f"agent.noise_color must lie in [0, 2] (0 white, 1 pink, 2 red), got {noise_color}")
         self.world_model = world_model
         self.behavior = behavior
         self.lrs = {"model": model_lr, "actor": actor_lr, "critic": critic_lr}
         self.adam_eps, self.grad_clip, self.expl_noise = adam_eps, grad_clip, expl_noise
+        # β of the collection noise's spectrum (btrl.noise); the Collector draws it, since it knows the episodes.
+        self.noise_color = float(noise_color)
         if compile:
             self.compile_steps(compile_mode)
 
@@ -86,11 +90,15 @@ class Agent(nn.Module):
         return self.world_model.rssm.initial(batch_size, device=device), zeros
 
     @torch.no_grad()
-    def act(self, obs: Tensor, state: tuple, explore: bool) -> tuple[Tensor, tuple]:
-        """Action for uint8 obs (N, H, W, 3) given the previous (latent, action); returns the new state."""
+    def act(self, obs: Tensor, state: tuple, explore: bool, draws: Tensor | None = None) -> tuple[Tensor, tuple]:
+        """Action for uint8 obs (N, H, W, 3) given the previous (latent, action); returns the new state.
+
+        draws (N, 2A): the standard-normal draws of an exploring action (the policy's sample, then the
+        additive noise), e.g. coloured noise from the Collector; None: fresh white draws.
+        """
         latent, prev_action = state
         embed = self.world_model.encoder(self.world_model.preprocess(obs))  # (N, E)
         latent, _ = self.world_model.rssm.obs_step(latent, prev_action, embed)
         feat = self.world_model.rssm.get_feat(latent)
-        action = self.behavior.act(feat, explore=explore, noise=self.expl_noise)  # (N, A)
+        action = self.behavior.act(feat, explore=explore, noise=self.expl_noise, draws=draws)  # (N, A)
         return action, (latent, action)

@@ -17,6 +17,7 @@ import torch
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 
 from btrl.errors import ConfigError
+from btrl.noise import ColoredNoise
 
 
 def env_factories(num_envs: int, seed: int = 0, **make_env_kwargs: Any) -> list[Callable[[], gymnasium.Env]]:
@@ -65,6 +66,10 @@ class Collector:
         self.action_dim = int(space.shape[0])
         self._low, self._high = space.low, space.high
         self.rng = np.random.default_rng(seed)  # random actions; saved in checkpoints
+        # agent.noise_color > 0: the exploring actions' draws are coloured, one sequence per env and episode.
+        color = float(getattr(agent, "noise_color", 0.0))
+        self.noise = (ColoredNoise(self.num_envs, 2 * self.action_dim, color, seed=None if seed is None else seed + 1)
+                      if color > 0 else None)
         obs, info = envs.reset(seed=seed)  # (N, H, W, 3)
         self._obs = obs
         self._episodes = [self._new_episode(o, _extras(info, i)) for i, o in enumerate(obs)]
@@ -92,7 +97,8 @@ class Collector:
             action = self.rng.uniform(self._low, self._high, (self.num_envs, self.action_dim)).astype(np.float32)
         else:
             obs_t = torch.as_tensor(self._obs, device=self.device)  # (N, H, W, 3) uint8
-            action_t, self._state = self.agent.act(obs_t, self._state, explore=True)
+            draws = None if self.noise is None else torch.as_tensor(self.noise.sample(), device=self.device)
+            action_t, self._state = self.agent.act(obs_t, self._state, explore=True, draws=draws)  # draws (N, 2A)
             action = action_t.cpu().numpy().astype(np.float32)  # (N, A)
         obs, reward, terminated, truncated, info = self.envs.step(action)
         done = np.logical_or(terminated, truncated)
@@ -112,6 +118,8 @@ class Collector:
                 self._episodes[i] = self._new_episode(obs[i], _extras(info, i))
         if done.any():
             self._reset_state(done)
+            if self.noise is not None:
+                self.noise.reset(done)
         self._obs = obs
         return finished
 

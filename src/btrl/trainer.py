@@ -264,7 +264,8 @@ class Trainer:
                          "skipped_updates": self.skipped_updates},
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
                     "torch": torch.get_rng_state(), "action": self.collector.rng.bit_generator.state,
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
+                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+                    "noise": None if self.collector.noise is None else self.collector.noise.state_dict()},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -280,6 +281,8 @@ class Trainer:
         np.random.set_state(rng["numpy"])
         torch.set_rng_state(rng["torch"])
         self.collector.rng.bit_generator.state = rng["action"]
+        if rng.get("noise") is not None and self.collector.noise is not None:
+            self.collector.noise.load_state_dict(rng["noise"])
         if rng.get("cuda") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(rng["cuda"])
 

@@ -225,11 +225,19 @@ class ActorCritic(nn.Module):
         return actor_loss, critic_loss, metrics
 
     @torch.no_grad()
-    def act(self, feat: Tensor, explore: bool, noise: float) -> Tensor:
-        """Action for feat (N, F): a sample plus Gaussian exploration noise, or the mode when evaluating."""
+    def act(self, feat: Tensor, explore: bool, noise: float, draws: Tensor | None = None) -> Tensor:
+        """Action for feat (N, F): a sample plus Gaussian exploration noise, or the mode when evaluating.
+
+        draws (N, 2A): the standard-normal draws to use, the sample's then the noise's (Agent.act); None: fresh.
+        """
         if not explore:
             return self.actor.mode(feat)
-        action = self.actor(feat).sample()
+        if draws is None:
+            action = self.actor(feat).sample()
+            extra = torch.randn_like(action) if noise > 0 else None
+        else:
+            sample_draw, extra = draws.to(feat.device, torch.float32).chunk(2, dim=-1)
+            action = self.actor.rsample(feat, sample_draw)
         if noise > 0:
-            action = action + noise * torch.randn_like(action)
+            action = action + noise * extra
         return action.clamp(-1.0, 1.0)

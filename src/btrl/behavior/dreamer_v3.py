@@ -314,11 +314,19 @@ class DreamerV3Behavior(nn.Module):
                 "actor/return_high": self.return_norm.high.clone(), "critic/value": value[:-1].detach().mean()}
 
     @torch.no_grad()
-    def act(self, feat: Tensor, explore: bool, noise: float) -> Tensor:
-        """Action for feat (N, F): a policy sample plus Gaussian `noise` (the Agent's), or the mean when evaluating."""
+    def act(self, feat: Tensor, explore: bool, noise: float, draws: Tensor | None = None) -> Tensor:
+        """Action for feat (N, F): a policy sample plus Gaussian `noise` (the Agent's), or the mean when evaluating.
+
+        draws (N, 2A): the standard-normal draws to use, the sample's then the noise's (Agent.act); None: fresh.
+        """
         if not explore:
             return self.actor.mode(feat)
-        action = self.actor.rsample(feat, torch.randn(*feat.shape[:-1], self.action_dim, device=feat.device))
+        if draws is None:
+            sample_draw = torch.randn(*feat.shape[:-1], self.action_dim, device=feat.device)
+            extra = None
+        else:
+            sample_draw, extra = draws.to(feat.device, torch.float32).chunk(2, dim=-1)
+        action = self.actor.rsample(feat, sample_draw)
         if noise > 0:
-            action = action + noise * torch.randn_like(action)
+            action = action + noise * (torch.randn_like(action) if extra is None else extra)
         return action.clamp(-1.0, 1.0)
