@@ -1,4 +1,4 @@
-"""Coloured exploration noise (btrl/noise.py): its spectrum, its per-env episodes, and what the Collector does with it."""
+"""Coloured exploration noise (btrl/noise.py): its spectrum, its per-env episodes, what the Collector does with it."""
 
 from __future__ import annotations
 
