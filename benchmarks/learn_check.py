@@ -41,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TASK, GOAL, LAST_EVALS = "cartpole_swingup", 3.0, 2
 # The return of a constant, saturated action on cartpole_swingup: where a stuck actor's evaluations land.
 PLATEAU = (70.0, 77.0)
+UPRIGHT_BIN = 10_000  # env steps per bin of the replay's upright share
 RANDOM_CACHE = ROOT / "benchmarks" / "random_baseline.json"
 RANDOM_SEED = 0
 
@@ -224,6 +225,31 @@ def random_baseline(cfg: DictConfig, episodes: int, cache: Path = RANDOM_CACHE, 
 
 
 # ------------------------------------------------------------------------------------------ statistics
+def replay_upright(run_dir: Path, bin_steps: int = UPRIGHT_BIN) -> list[float]:
+    """Share of a run's collected steps with the pole within 60° of upright (cos > 0.5), per `bin_steps` env steps.
+
+    What the world model could have learned the upright states' reward from: a run on the plateau has none.
+    Empty where the episodes have no `state` (cartpole's observation: cart x, cos, sin, velocities).
+    """
+    from btrl.restore import run_config
+
+    paths = sorted((run_dir / "episodes").glob("*.npz"))
+    if not paths:
+        return []
+    repeat = int(run_config(run_dir).env.action_repeat)
+    upright = []
+    for path in paths:
+        with np.load(path) as episode:
+            if "state" not in episode.files:
+                return []
+            cos = episode["state"][1:, 1]  # (L-1,): the steps the actions led to
+        upright.append(cos > 0.5)
+    up = np.concatenate(upright)
+    step = np.arange(1, len(up) + 1) * repeat  # env step of each collected step (prefill included)
+    bins = (step - 1) // bin_steps
+    return [float(up[bins == b].mean()) for b in range(int(bins[-1]) + 1)]
+
+
 def run_rows(evals: pd.DataFrame, runs: list[Run], random_mean: float) -> pd.DataFrame:
     """One row per run from its eval returns (columns run, step, return): final, plateau share, goal."""
     rows = []
@@ -239,7 +265,8 @@ def run_rows(evals: pd.DataFrame, runs: list[Run], random_mean: float) -> pd.Dat
                      "evals": values.round(1).tolist(), "final_return": final,
                      "ratio_to_random": final / random_mean if random_mean > 0 else float("nan"),
                      "plateau_share": float(on_plateau.mean()),
-                     "last_evals_on_plateau": bool(on_plateau[-LAST_EVALS:].all())})
+                     "last_evals_on_plateau": bool(on_plateau[-LAST_EVALS:].all()),
+                     "replay_upright": [round(u, 4) for u in replay_upright(run.dir)]})
     frame = pd.DataFrame(rows)
     frame["passed"] = frame["ratio_to_random"] >= GOAL
     return frame
@@ -264,8 +291,15 @@ def group_summary(rows: pd.DataFrame, random_mean: float, n_boot: int = 2000) ->
                        "seeds": group["seed"].tolist(), "finals": finals.round(2).tolist(), **stats,
                        "seeds_passed": int(group["passed"].sum()),
                        "plateau_share": float(((evals >= PLATEAU[0]) & (evals <= PLATEAU[1])).mean()),
-                       "seeds_ending_on_plateau": int(group["last_evals_on_plateau"].sum())})
+                       "seeds_ending_on_plateau": int(group["last_evals_on_plateau"].sum()),
+                       "replay_upright": _mean_lists(group["replay_upright"])})
     return groups
+
+
+def _mean_lists(lists: pd.Series) -> list[float]:
+    """Element-wise mean of lists, over the longest prefix that every list has."""
+    common = min((len(x) for x in lists), default=0)
+    return [round(float(np.mean([x[i] for x in lists])), 4) for i in range(common)]
 
 
 def print_summary(groups: list[dict], random: dict[str, dict]) -> None:
@@ -286,6 +320,9 @@ def print_summary(groups: list[dict], random: dict[str, dict]) -> None:
               f"{mean['ratio_to_random']:4.2f} [{mean['ratio_ci95'][0]:.2f}, {mean['ratio_ci95'][1]:.2f}] "
               f"{g['seeds_passed']}/{len(g['seeds']):<5d} {100 * g['plateau_share']:5.0f}%  "
               f"({g['seeds_ending_on_plateau']} seed(s) end on it)")
+        if g["replay_upright"]:
+            print(f"{'':33s} replay within 60° of upright, per {UPRIGHT_BIN // 1000}k env steps (mean over seeds): "
+                  + " ".join(f"{u:.2f}" for u in g["replay_upright"]))
 
 
 # -------------------------------------------------------------------------------------------- figures

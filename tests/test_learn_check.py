@@ -57,6 +57,27 @@ def test_per_seed_finals_mean_iqm_and_plateau_share(tmp_path):
     assert group["plateau_share"] == pytest.approx(4 / 12)
 
 
+def test_the_replays_upright_share_per_bin_of_env_steps(tmp_path):
+    from btrl.replay import EpisodeReplay
+
+    shares = []
+    for seed, cosines in ((0, [[-1.0] * 10, [-1.0] * 5 + [0.9] * 5, [1.0] * 10]), (1, [[-1.0] * 10] * 3)):
+        run_dir = tmp_path / f"s{seed}"
+        (run_dir / ".hydra").mkdir(parents=True)
+        (run_dir / ".hydra" / "config.yaml").write_text("env:\n  action_repeat: 2\n")
+        replay = EpisodeReplay(run_dir / "episodes")
+        for cos in cosines:  # 10 steps after the first observation: 20 env steps each
+            state = np.zeros((11, 5), np.float32)
+            state[1:, 1] = cos
+            replay.add_episode({"obs": np.zeros((11, 8, 8, 3), np.uint8), "action": np.zeros((11, 1), np.float32),
+                                "reward": np.zeros(11, np.float32), "is_first": np.arange(11) == 0,
+                                "is_terminal": np.zeros(11, bool), "state": state})
+        shares.append(learn_check.replay_upright(run_dir, bin_steps=40))
+    assert shares == [[0.25, 1.0], [0.0, 0.0]]  # bins of 40 env steps: episodes 1-2, then episode 3
+    assert learn_check._mean_lists(pd.Series(shares + [[0.5]])) == [0.25]  # the prefix every run has
+    assert learn_check.replay_upright(tmp_path / "no_run") == []
+
+
 def test_random_baseline_is_scored_once_and_cached(tmp_path, monkeypatch):
     cache = tmp_path / "random.json"
     cfg = learn_check.eval_config("smoke", "none", [])
