@@ -89,3 +89,27 @@ def test_the_collector_explores_with_the_agents_noise_colour():
     # Dreamer v1's broad initial policy (std 5) makes an action ~ sign of its draw: white draws flip it every
     # step, pink ones hold it for a while.
     assert abs(lag1[0.0]) < 0.15 and lag1[1.0] > 0.4
+
+
+def test_a_checkpoint_carries_the_noise_so_a_resumed_run_draws_the_same():
+    import types
+
+    from btrl.trainer import Trainer
+
+    trainer = Trainer(device="cpu")
+    trainer.agent = tiny_agent("btrl", noise_color=1.0)
+    trainer.optimizers = trainer.agent.configure_optimizers()
+    noise = ColoredNoise(num_envs=1, dim=2 * A, beta=1.0, length=16, seed=0)
+    trainer.collector = types.SimpleNamespace(rng=np.random.default_rng(0), noise=noise)
+    for _ in range(5):
+        noise.sample()
+    state = trainer.state_dict()
+    ahead = np.stack([noise.sample() for _ in range(20)])
+    trainer.collector.noise = ColoredNoise(num_envs=1, dim=2 * A, beta=1.0, length=16, seed=99)  # a fresh process
+    trainer.load_state_dict(state)
+    np.testing.assert_array_equal(ahead, np.stack([trainer.collector.noise.sample() for _ in range(20)]))
+    trainer.collector.noise = None  # white noise: nothing saved
+    assert trainer.state_dict()["rng"]["noise"] is None
+    del state["rng"]["noise"]  # a checkpoint from before coloured noise still loads
+    trainer.collector.noise = noise
+    trainer.load_state_dict(state)
