@@ -33,8 +33,7 @@ def test_the_scripted_swingup_scores_far_above_the_plateau():
 @pytest.mark.slow
 def test_probe_of_a_cartpole_smoke_run(tmp_path):
     run_dir = tmp_path / "run"
-    train("experiment=smoke", "task=cartpole_swingup", "trainer.steps=200", "callbacks.evaluate.every=200",
-          "callbacks.log_video.every=200", f"hydra.run.dir={run_dir}")
+    train("experiment=smoke", "task=cartpole_swingup", "trainer.steps=200", f"hydra.run.dir={run_dir}")
     report = swingup_probe.main([str(run_dir), "--episodes", "1"])
     assert json.loads((run_dir / "swingup_probe.json").read_text()) == json.loads(json.dumps(report))
     assert report["env_step"] == 200 and set(report["results"]) == {"agent", "swingup"}
