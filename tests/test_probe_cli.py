@@ -1,4 +1,4 @@
-"""State in the replay, `btrl-probe` on a real run directory, the Probe callback, and `bench_repr.py --quick`."""
+"""State in the replay, `btrl-probe` and the swing-up probe on a real run, the Probe callback, bench_repr --quick."""
 
 from __future__ import annotations
 
@@ -76,18 +76,25 @@ def test_collector_episodes_carry_state_video_and_frame(tmp_path):
     assert replay.sample(2, 4, keys=("state",))["state"].shape == (2, 4, 5)
 
 
-def test_btrl_probe_on_a_smoke_run_writes_every_target(tmp_path):
-    run_dir = tmp_path / "run"
-    train("experiment=smoke", "objective=cvrl", f"hydra.run.dir={run_dir}")
+@pytest.fixture(scope="module")
+def cartpole_run(tmp_path_factory):
+    """A smoke run on cartpole (CVRL), shared by `btrl-probe` and the swing-up probe."""
+    run_dir = tmp_path_factory.mktemp("probe") / "run"
+    train("experiment=smoke", "objective=cvrl", "task=cartpole_swingup", f"hydra.run.dir={run_dir}")
+    return run_dir
+
+
+def test_btrl_probe_on_a_smoke_run_writes_every_target(cartpole_run, tmp_path):
+    run_dir = cartpole_run
     proc = subprocess.run([sys.executable, "-m", "btrl.probe", str(run_dir), "--episodes", "4"], cwd=ROOT,
                           env=cli_env(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads((run_dir / "probe.json").read_text())
-    assert report["env_step"] == 400 and report["task"] == "cheetah_run"
+    assert report["env_step"] == 400 and report["task"] == "cartpole_swingup"
     assert set(report["results"]) == {"actor", "random"}
     for results in report["results"].values():
         assert set(results) == TARGETS
-        assert len(results["state"]["r2"]) == 17 and len(results["background"]["r2"]) == 64
+        assert len(results["state"]["r2"]) == 5 and len(results["background"]["r2"]) == 64  # x, cos, sin, 2 vel
         assert results["state@15"]["n_test"] == results["state"]["n_test"] - 4 * 15
         # leakage: first halves of the training episodes fit, second halves score
         assert results["background"]["n_test"] == 4 * (51 - 51 // 2)
@@ -102,6 +109,34 @@ def test_btrl_probe_on_a_smoke_run_writes_every_target(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "btrl.probe", str(tmp_path / "missing")], cwd=ROOT, env=cli_env(),
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "btrl-probe: error:" in bad.stderr
+
+
+def test_swingup_probe_on_the_smoke_run(cartpole_run, tmp_path):
+    """benchmarks/swingup_probe.py on a real run (its scripted policy: tests/test_swingup_probe.py)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import swingup_probe
+
+    run_dir = cartpole_run
+    report = swingup_probe.main([str(run_dir), "--episodes", "1", "--json", str(tmp_path / "swingup.json")])
+    assert json.loads((tmp_path / "swingup.json").read_text()) == json.loads(json.dumps(report))
+    assert report["env_step"] == 400 and set(report["results"]) == {"agent", "swingup"}
+    for (result,) in report["results"].values():
+        assert result["seed"] == 0 and 0 <= result["upright_share"] <= 1 and result["reward_mae"] >= 0
+        assert all(np.isfinite(result[k]) for k in ("return", "predicted_return", "open_loop_real",
+                                                       "open_loop_predicted", "value_other"))
+    # The scripted episode is the policy's, whatever the agent: its return is that of playing it directly.
+    from btrl.envs import make_env
+
+    env = make_env(task="cartpole_swingup", background="builtin", split="eval", seed=0, episode_length=100)
+    _, info = env.reset(seed=0)
+    total, done = 0.0, False
+    while not done:
+        _, reward, terminated, truncated, info = env.step(swingup_probe.swingup_action(info["observation"]))
+        total, done = total + reward, terminated or truncated
+    env.close()
+    assert report["results"]["swingup"][0]["return"] == pytest.approx(total, rel=1e-5)
+    # 50 agent steps: 51 - 15 open-loop starts, each a 15-step sum of rewards in [0, 1].
+    assert 0 <= report["results"]["swingup"][0]["open_loop_real"] <= 15
 
 
 def test_probe_callback_logs_r2_next_to_the_returns(tmp_path):
