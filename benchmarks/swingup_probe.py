@@ -48,31 +48,6 @@ def swingup_action(observation: np.ndarray) -> np.ndarray:
     return np.array([np.clip(u, -1.0, 1.0)], np.float32)
 
 
-def play(run, policy: str, seed: int) -> dict[str, np.ndarray]:
-    """One eval-env episode of `policy` ('agent': the mode; 'swingup': scripted), in the replay's format + state."""
-    env = run.make_env("eval", seed)
-    agent = run.agent
-    obs, info = env.reset(seed=seed)
-    latent = agent.initial_state(1, torch.device("cpu"))
-    steps = {"obs": [obs], "action": [np.zeros(agent.world_model.action_dim, np.float32)], "reward": [0.0],
-             "state": [info["observation"]]}
-    done = False
-    while not done:
-        mode, (post, _) = agent.act(torch.as_tensor(obs)[None], latent, explore=False)  # filters obs
-        action = mode[0].numpy() if policy == "agent" else swingup_action(info["observation"])
-        latent = (post, torch.as_tensor(action)[None])  # the next filter step sees the action taken
-        obs, reward, terminated, truncated, info = env.step(action)
-        done = terminated or truncated
-        for key, value in (("obs", obs), ("action", action), ("reward", reward), ("state", info["observation"])):
-            steps[key].append(value)
-    env.close()
-    episode = {k: np.asarray(v) for k, v in steps.items()}
-    episode["action"] = episode["action"].astype(np.float32).reshape(len(episode["obs"]), -1)
-    episode["reward"] = episode["reward"].astype(np.float32)
-    episode["is_first"] = np.arange(len(episode["obs"])) == 0
-    return episode
-
-
 @torch.no_grad()
 def beliefs(run, episode: dict[str, np.ndarray]) -> dict[str, float]:
     """What the world model and critic make of one episode (see the module docstring)."""
@@ -120,10 +95,16 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{args.run_dir} at env step {run.env_step}")
     print(f"{'policy':8s} {'seed':>4s} {'return':>7s} {'predicted':>9s} {'reward MAE':>10s} "
           f"{'15-step real / pred (corr)':>27s} {'upright':>7s} {'value upright / other':>22s}")
+    from btrl.probe import collect_episodes
+
+    env = run.make_env("eval", 0)
+    episodes = {"agent": collect_episodes(env, args.episodes, "actor", 0, agent=run.agent),  # eval seeds 0, 1, ...
+                "swingup": collect_episodes(env, args.episodes, lambda info: swingup_action(info["observation"]), 0)}
+    env.close()
     results: dict[str, list[dict]] = {"agent": [], "swingup": []}
     for seed in range(args.episodes):
         for policy in results:
-            r = {"seed": seed, **beliefs(run, play(run, policy, seed))}
+            r = {"seed": seed, **beliefs(run, episodes[policy][seed])}
             results[policy].append(r)
             print(f"{policy:8s} {seed:4d} {r['return']:7.1f} {r['predicted_return']:9.1f} {r['reward_mae']:10.3f} "
                   f"{r['open_loop_real']:9.2f} / {r['open_loop_predicted']:5.2f} ({r['open_loop_corr']:5.2f}) "

@@ -40,25 +40,27 @@ def held_random_actions(rng: np.random.Generator, action_dim: int, max_hold: int
     return act
 
 
-def collect_episodes(env, n: int, policy: str, seed: int, agent: torch.nn.Module | None = None,
-                     device: torch.device | str = "cpu", progress: bool = False,
+def collect_episodes(env, n: int, policy: str | Callable[[dict], np.ndarray], seed: int,
+                     agent: torch.nn.Module | None = None, device: torch.device | str = "cpu", progress: bool = False,
                      should_stop: Callable[[], bool] = lambda: False) -> list[dict[str, np.ndarray]]:
     """`n` episodes of `env` in the replay's format (with `state`, `video`, `frame`).
 
-    policy: 'actor' (the agent's mode, no exploration noise), 'random' (uniform each step) or 'held'.
+    policy: 'actor' (the agent's mode, no exploration noise), 'random' (uniform each step), 'held', or a
+    function of the env's last info dict (e.g. a scripted controller reading info['observation']).
     Episode i resets with seed + i, so a set of episodes is the same on every call. When `should_stop()`
     turns true (a stop signal during training) the episodes finished so far are returned.
     """
     from tqdm.auto import tqdm
 
-    if policy not in POLICIES:
+    if not callable(policy) and policy not in POLICIES:
         raise ConfigError(f"unknown probe policy {policy!r}; valid: {', '.join(POLICIES)}")
     if policy == "actor" and agent is None:
         raise ConfigError("policy='actor' needs the agent")
     rng = np.random.default_rng(seed)
     action_dim = int(env.action_space.shape[0])
     episodes = []
-    for i in tqdm(range(n), desc=f"probe episodes ({policy})", disable=not progress, leave=False):
+    name = policy if isinstance(policy, str) else getattr(policy, "__name__", "scripted")
+    for i in tqdm(range(n), desc=f"probe episodes ({name})", disable=not progress, leave=False):
         obs, info = env.reset(seed=seed + i)
         ep = {"obs": [obs], "action": [np.zeros(action_dim, np.float32)], "reward": [0.0], "is_first": [True],
               "is_terminal": [False], "state": [info["observation"]], "video": [info["video"]],
@@ -75,6 +77,8 @@ def collect_episodes(env, n: int, policy: str, seed: int, agent: torch.nn.Module
                 action = action_t[0].float().cpu().numpy()
             elif policy == "held":
                 action = held()
+            elif callable(policy):
+                action = np.asarray(policy(info), np.float32)
             else:
                 action = rng.uniform(-1, 1, action_dim).astype(np.float32)
             obs, reward, terminated, truncated, info = env.step(action)
