@@ -129,6 +129,19 @@ class Critic(nn.Module):
         return self.net(feat).squeeze(-1)
 
 
+def exploring_action(actor: nn.Module, feat: Tensor, action_dim: int, noise: float,
+                     draws: Tensor | None = None) -> Tensor:
+    """actor.rsample(feat, ε₁) + noise·ε₂ clamped to [-1, 1], from standard-normal draws (N, 2A) = [ε₁, ε₂].
+
+    Both behaviours explore so; draws come from the Collector (coloured noise, btrl.noise) or, when None, fresh
+    white ones.
+    """
+    if draws is None:
+        draws = torch.randn(*feat.shape[:-1], 2 * action_dim, device=feat.device)
+    sample_draw, noise_draw = draws.chunk(2, dim=-1)  # (N, A) each
+    return (actor.rsample(feat, sample_draw) + noise * noise_draw).clamp(-1.0, 1.0)
+
+
 class ActorCritic(nn.Module):
     """Learns behaviour from imagined rollouts of `horizon` steps from every posterior state."""
 
@@ -226,18 +239,7 @@ class ActorCritic(nn.Module):
 
     @torch.no_grad()
     def act(self, feat: Tensor, explore: bool, noise: float, draws: Tensor | None = None) -> Tensor:
-        """Action for feat (N, F): a sample plus Gaussian exploration noise, or the mode when evaluating.
-
-        draws (N, 2A): the standard-normal draws to use, the sample's then the noise's (Agent.act); None: fresh.
-        """
+        """Action for feat (N, F): a sample plus Gaussian exploration noise, or the mode when evaluating."""
         if not explore:
             return self.actor.mode(feat)
-        if draws is None:
-            action = self.actor(feat).sample()
-            extra = torch.randn_like(action) if noise > 0 else None
-        else:
-            sample_draw, extra = draws.to(feat.device, torch.float32).chunk(2, dim=-1)
-            action = self.actor.rsample(feat, sample_draw)
-        if noise > 0:
-            action = action + noise * extra
-        return action.clamp(-1.0, 1.0)
+        return exploring_action(self.actor, feat, self.action_dim, noise, draws)

@@ -31,7 +31,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from btrl.behavior.actor_critic import frozen, lambda_return
+from btrl.behavior.actor_critic import exploring_action, frozen, lambda_return
 from btrl.errors import ConfigError
 from btrl.world_model.fast import MaybeCompiled
 from btrl.world_model.rssm import RSSMState
@@ -315,18 +315,7 @@ class DreamerV3Behavior(nn.Module):
 
     @torch.no_grad()
     def act(self, feat: Tensor, explore: bool, noise: float, draws: Tensor | None = None) -> Tensor:
-        """Action for feat (N, F): a policy sample plus Gaussian `noise` (the Agent's), or the mean when evaluating.
-
-        draws (N, 2A): the standard-normal draws to use, the sample's then the noise's (Agent.act); None: fresh.
-        """
+        """Action for feat (N, F): a policy sample plus Gaussian `noise` (the Agent's), or the mean when evaluating."""
         if not explore:
             return self.actor.mode(feat)
-        if draws is None:
-            sample_draw = torch.randn(*feat.shape[:-1], self.action_dim, device=feat.device)
-            extra = None
-        else:
-            sample_draw, extra = draws.to(feat.device, torch.float32).chunk(2, dim=-1)
-        action = self.actor.rsample(feat, sample_draw)
-        if noise > 0:
-            action = action + noise * (torch.randn_like(action) if extra is None else extra)
-        return action.clamp(-1.0, 1.0)
+        return exploring_action(self.actor, feat, self.action_dim, noise, draws)
