@@ -192,12 +192,14 @@ class _ActionIsState(nn.Module):
         return -feat[..., -A:].pow(2).sum(-1)
 
 
-def _saturated_actor_grad(actor_grad: str, actor_entropy: float, raw_mean: float = 3.0) -> torch.Tensor:
+def _saturated_actor_grad(actor_grad: str, actor_entropy: float, raw_mean: float = 3.0,
+                          actor_mean_reg: float = 0.0) -> torch.Tensor:
     """Gradient of the actor loss on the output bias of an actor whose mean is tanh(raw_mean) everywhere."""
     torch.manual_seed(0)
     start = RSSMState(torch.zeros(4096, A), torch.ones(4096, A), torch.zeros(4096, A), torch.randn(4096, D))
     behavior = DreamerV3Behavior(D + A, A, horizon=5, actor_units=16, actor_layers=2, critic_units=16,
-                                 critic_layers=2, actor_grad=actor_grad, actor_entropy=actor_entropy)
+                                 critic_layers=2, actor_grad=actor_grad, actor_entropy=actor_entropy,
+                                 actor_mean_reg=actor_mean_reg)
     last = behavior.actor.net[-1]
     with torch.no_grad():
         last.weight.zero_()
@@ -220,6 +222,18 @@ def test_a_saturated_actor_is_pulled_back(actor_grad):
     assert torch.all(ratio > 0.003), ratio
     entropy_only = _saturated_actor_grad(actor_grad, 1.0) - grad  # the entropy term's own gradient (× 1/3e-4)
     assert torch.all(entropy_only[A:] < 0), entropy_only  # descent raises the std
+
+
+@pytest.mark.parametrize("actor_grad", ["reinforce", "backprop"])
+def test_the_mean_regulariser_pulls_a_saturated_mean_back_by_its_own_gradient(actor_grad):
+    """actor_mean_reg c adds exactly c·μ·mean(weight) to the pre-tanh mean's gradient, and nothing to the std's."""
+    plain = _saturated_actor_grad(actor_grad, 0.0)
+    regularised = _saturated_actor_grad(actor_grad, 0.0, actor_mean_reg=1e-2)
+    gamma, horizon = 0.997, 5  # the behaviour's defaults and the helper's horizon
+    mean_weight = sum(gamma ** t for t in range(horizon)) / horizon
+    torch.testing.assert_close(regularised[:A] - plain[:A], torch.full((A,), 1e-2 * 3.0 * mean_weight))
+    torch.testing.assert_close(regularised[A:], plain[A:])  # the std is left alone
+    assert torch.all(regularised[:A] > plain[:A]), (plain, regularised)
 
 
 def test_a_saturated_actor_still_explores():

@@ -14,6 +14,7 @@ min_std: 0.1
 max_std: 1.0
 actor_entropy: 3.0e-4  # a fixed weight: returns are normalised, so it means the same on every task
 actor_grad: reinforce  # reinforce (DreamerV3 today) | backprop (the 2023 paper, for continuous actions)
+actor_mean_reg: 0.0    # > 0: pull the pre-tanh mean towards 0 (SAC's regulariser; not DreamerV3), against saturation
 # Critic: two-hot over `bins` symlog bins in [-20, 20], regularised towards its slow EMA copy.
 bins: 255
 slow_critic_rate: 0.02

@@ -114,6 +114,17 @@ class PercentileNormalizer(nn.Module):
         return torch.clamp(self.high - self.low, min=self.floor)
 
 
+def normal_log_prob(action: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """log N(action; mean, std) summed over the last dim: (..., A) -> (...)."""
+    z = (action - mean) / std
+    return (-0.5 * z.pow(2) - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def normal_entropy(std: Tensor) -> Tensor:
+    """Entropy of independent Normals with std (..., A), summed over the last dim."""
+    return (0.5 * math.log(2 * math.pi * math.e) + std.log()).sum(-1)
+
+
 class BoundedNormalActor(nn.Module):
     """Normal(tanh(μ), σ) with σ = (max − min)·sigmoid(s + 2) + min, independent over action dims."""
 
@@ -126,12 +137,16 @@ class BoundedNormalActor(nn.Module):
         self.net = mlp(feat_dim, 2 * action_dim, units, layers)
         self.min_std, self.max_std = min_std, max_std
 
-    def mean_std(self, feat: Tensor) -> tuple[Tensor, Tensor]:
-        """Mean and std (..., A) of the policy at feat (..., F)."""
+    def forward(self, feat: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Pre-tanh mean μ, mean tanh(μ) and std (..., A) of the policy at feat (..., F)."""
         raw_mean, raw_std = self.net(feat).float().chunk(2, dim=-1)
         # +2: σ starts near its top, a broad policy (2023 nets.py and HEAD heads.py).
         std = (self.max_std - self.min_std) * torch.sigmoid(raw_std + 2.0) + self.min_std
-        return torch.tanh(raw_mean), std
+        return raw_mean, torch.tanh(raw_mean), std
+
+    def mean_std(self, feat: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and std (..., A) of the policy at feat (..., F)."""
+        return self(feat)[1:]
 
     def rsample(self, feat: Tensor, noise: Tensor) -> Tensor:
         """mean + std·noise for the standard-normal draw noise (..., A); unbounded (clip before use)."""
@@ -140,14 +155,11 @@ class BoundedNormalActor(nn.Module):
 
     def log_prob(self, feat: Tensor, action: Tensor) -> Tensor:
         """log π(action | feat), summed over action dims (...,)."""
-        mean, std = self.mean_std(feat)
-        z = (action - mean) / std
-        return (-0.5 * z.pow(2) - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return normal_log_prob(action, *self.mean_std(feat))
 
     def entropy(self, feat: Tensor) -> Tensor:
         """Closed-form entropy of the Normal (...,); it depends on σ alone."""
-        _, std = self.mean_std(feat)
-        return (0.5 * math.log(2 * math.pi * math.e) + std.log()).sum(-1)
+        return normal_entropy(self.mean_std(feat)[1])
 
     def mode(self, feat: Tensor) -> Tensor:
         """The evaluation action: the mean tanh(μ)."""
@@ -197,10 +209,10 @@ class DreamerV3Behavior(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, horizon: int = 15, gamma: float = 0.997,
                  lambda_: float = 0.95, actor_units: int = 400, actor_layers: int = 4, critic_units: int = 400,
                  critic_layers: int = 3, min_std: float = 0.1, max_std: float = 1.0, actor_entropy: float = 3e-4,
-                 actor_grad: str = "reinforce", bins: int = 255, slow_critic_rate: float = 0.02,
-                 slow_critic_reg: float = 1.0, slow_target: bool = False, return_decay: float = 0.99,
-                 return_low: float = 5.0, return_high: float = 95.0, return_floor: float = 1.0,
-                 compile: bool = False):
+                 actor_grad: str = "reinforce", actor_mean_reg: float = 0.0, bins: int = 255,
+                 slow_critic_rate: float = 0.02, slow_critic_reg: float = 1.0, slow_target: bool = False,
+                 return_decay: float = 0.99, return_low: float = 5.0, return_high: float = 95.0,
+                 return_floor: float = 1.0, compile: bool = False):
         super().__init__()
         if horizon < 1:
             raise ConfigError(f"behavior.horizon must be a positive integer, got {horizon}")
@@ -208,11 +220,12 @@ class DreamerV3Behavior(nn.Module):
             raise ConfigError(f"behavior.gamma and behavior.lambda_ must lie in [0, 1], got {gamma}, {lambda_}")
         if actor_grad not in ACTOR_GRADS:
             raise ConfigError(f"behavior.actor_grad must be one of {', '.join(ACTOR_GRADS)}, got {actor_grad!r}")
-        if actor_entropy < 0 or slow_critic_reg < 0 or not 0 < slow_critic_rate <= 1:
-            raise ConfigError(f"behavior.actor_entropy and slow_critic_reg must be >= 0 and slow_critic_rate in "
-                              f"(0, 1], got {actor_entropy}, {slow_critic_reg}, {slow_critic_rate}")
+        if actor_entropy < 0 or actor_mean_reg < 0 or slow_critic_reg < 0 or not 0 < slow_critic_rate <= 1:
+            raise ConfigError(f"behavior.actor_entropy, actor_mean_reg and slow_critic_reg must be >= 0 and "
+                              f"slow_critic_rate in (0, 1], got {actor_entropy}, {actor_mean_reg}, {slow_critic_reg}, "
+                              f"{slow_critic_rate}")
         self.horizon, self.gamma, self.lambda_ = horizon, gamma, lambda_
-        self.actor_entropy, self.actor_grad = actor_entropy, actor_grad
+        self.actor_entropy, self.actor_grad, self.actor_mean_reg = actor_entropy, actor_grad, actor_mean_reg
         self.slow_critic_rate, self.slow_critic_reg, self.slow_target = slow_critic_rate, slow_critic_reg, slow_target
         self.action_dim = action_dim
         self.actor = BoundedNormalActor(feat_dim, action_dim, actor_units, actor_layers, min_std, max_std)
@@ -275,14 +288,19 @@ class DreamerV3Behavior(nn.Module):
         self.return_norm.update(returns)
         scale = self.return_norm.scale()
         states = feat[:-1].detach()  # the policy and critic are trained at the imagined states, not through them
-        entropy = self.actor.entropy(states)  # (H, N)
+        raw_mean, mean, std = self.actor(states)  # (H, N, A) each
+        entropy = normal_entropy(std)  # (H, N)
         if self.actor_grad == "reinforce":
             advantage = ((returns - value[:-1]) / scale).detach()  # (2023 ImagActorCritic.loss; HEAD imag_loss)
-            objective = self.actor.log_prob(states, action.detach()) * advantage
+            objective = normal_log_prob(action.detach(), mean, std) * advantage
         else:
             # The pathwise gradient of R/S; the baseline v(s_t) only reduces the variance of REINFORCE.
             objective = returns / scale
-        actor_loss = -(weight * (objective + self.actor_entropy * entropy)).mean()
+        # Not DreamerV3: a pull of the pre-tanh mean towards 0 (SAC's policy regulariser, Haarnoja et al. 2018,
+        # mean_reg). At |μ| ≈ 3.7, where cartpole's plateau actors sit, tanh' ≈ 0.002 leaves the return almost no
+        # gradient on μ; the penalty keeps μ where the return can still move it. 0 (default) is DreamerV3.
+        penalty = self.actor_mean_reg * 0.5 * raw_mean.pow(2).sum(-1)  # (H, N)
+        actor_loss = -(weight * (objective + self.actor_entropy * entropy - penalty)).mean()
 
         logits = self.critic.logits(states)  # (H, N, K): one forward for both targets
         with torch.no_grad():
@@ -292,7 +310,9 @@ class DreamerV3Behavior(nn.Module):
         critic_loss = critic_loss + self.slow_critic_reg * self.critic.cross_entropy(logits, slow_value)
         critic_loss = (weight * critic_loss).mean()
         self._update_slow_critic()
-        return actor_loss, critic_loss, self._metrics(start, returns, reward, value, entropy, scale)
+        metrics = self._metrics(start, returns, reward, value, entropy, scale)
+        metrics["actor/raw_mean_abs"] = raw_mean.detach().abs().mean()
+        return actor_loss, critic_loss, metrics
 
     @torch.no_grad()
     def _update_slow_critic(self) -> None:
