@@ -156,7 +156,8 @@ def test_metrics_and_config_refusals():
         assert key in metrics and torch.isfinite(metrics[key])
     assert metrics["actor/return_scale"].item() == 1.0  # the floor: a fresh model's returns are tiny
     for kwargs, match in (({"actor_grad": "pathwise"}, "actor_grad"), ({"min_std": 1.0}, "min_std"),
-                          ({"actor_entropy": -1.0}, "actor_entropy"), ({"return_low": 99.0}, "percentiles")):
+                          ({"actor_entropy": -1.0}, "actor_entropy"), ({"return_low": 99.0}, "percentiles"),
+                          ({"actor_mean_reg": -1.0}, "actor_mean_reg"), ({"eval_policy": "mode"}, "eval_policy")):
         with pytest.raises(ConfigError, match=match):
             DreamerV3Behavior(8, 2, **kwargs)
 
@@ -234,6 +235,23 @@ def test_the_mean_regulariser_pulls_a_saturated_mean_back_by_its_own_gradient(ac
     torch.testing.assert_close(regularised[:A] - plain[:A], torch.full((A,), 1e-2 * 3.0 * mean_weight))
     torch.testing.assert_close(regularised[A:], plain[A:])  # the std is left alone
     assert torch.all(regularised[:A] > plain[:A]), (plain, regularised)
+
+
+def test_sampled_evaluation_draws_from_the_policy_without_the_extra_noise():
+    """eval_policy=sample (DreamerV3's evaluation): clip(mean + std·ε), its spread the actor's std, not + noise."""
+    agent = _tiny_agent()
+    behavior = agent.behavior
+    feat = torch.randn(1, agent.world_model.rssm.feat_dim).expand(20_000, -1)
+    mean, std = behavior.actor.mean_std(feat[:1])
+    behavior.eval_policy = "sample"
+    torch.manual_seed(0)
+    actions = behavior.act(feat, explore=False, noise=5.0)  # noise must not enter: std stays the actor's
+    torch.manual_seed(0)
+    expected = (mean + std * torch.randn(20_000, 2 * A)[:, :A]).clamp(-1, 1)
+    torch.testing.assert_close(actions, expected)
+    assert actions.abs().max() <= 1 and actions.std(0).min() > 0.5 * std.min()
+    behavior.eval_policy = "mean"
+    torch.testing.assert_close(behavior.act(feat[:1], explore=False, noise=5.0), mean)
 
 
 def test_a_saturated_actor_still_explores():

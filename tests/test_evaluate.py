@@ -80,3 +80,8 @@ def test_eval_of_a_folder_without_a_checkpoint_is_one_line(tmp_path):
     proc = btrl_eval(str(tmp_path), check=False)
     assert proc.returncode == 2 and proc.stderr.startswith("btrl-eval: error: ")
     assert "no readable checkpoint" in proc.stderr and proc.stderr.count("\n") == 1
+
+
+def test_eval_policy_choice_is_refused_for_a_behaviour_that_only_plays_its_mode(run_dir):
+    proc = btrl_eval(str(run_dir), "--policy", "sample", "--no-video", check=False)
+    assert proc.returncode == 2 and "--policy needs" in proc.stderr and "ActorCritic" in proc.stderr

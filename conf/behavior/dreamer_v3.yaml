@@ -25,3 +25,5 @@ return_decay: 0.99
 return_low: 5.0
 return_high: 95.0
 return_floor: 1.0
+# Evaluation: the actor's mean (Dreamer v1's protocol; the learn check's tables) or `sample` (DreamerV3 samples).
+eval_policy: mean

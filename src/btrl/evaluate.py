@@ -1,4 +1,4 @@
-"""`btrl-eval RUN`: play a trained run's actor (its mode) for N episodes, without training.
+"""`btrl-eval RUN`: play a trained run's actor (its mode, or `--policy sample`) for N episodes, without training.
 
 Prints the return as mean ± std, writes `<run>/eval/step<N>_<split>_s<seed>.json` (every return, the
 checkpoint's env step, split and seed) and each episode as an .mp4 next to it (OpenCV's mp4v codec).
@@ -46,8 +46,13 @@ def play_episode(agent: torch.nn.Module, env: Any, device: torch.device, record:
 
 
 def evaluate_run(run_dir: str | Path, episodes: int = 10, split: str = "eval", seed: int | None = None,
-                 video: bool = True, out: str | Path | None = None, device: str = "cpu") -> dict[str, Any]:
-    """Play `episodes` episodes of a run's checkpoint; write the JSON (and .mp4s); return the JSON's dict."""
+                 video: bool = True, out: str | Path | None = None, device: str = "cpu",
+                 policy: str | None = None) -> dict[str, Any]:
+    """Play `episodes` episodes of a run's checkpoint; write the JSON (and .mp4s); return the JSON's dict.
+
+    policy: the behaviour's evaluation policy, `mean` or `sample` (behaviours with an `eval_policy`, i.e.
+    dreamer_v3); None keeps the run's own.
+    """
     from btrl.loggers import write_mp4
     from btrl.restore import restore_run
     from btrl.trainer import seed_everything
@@ -55,10 +60,21 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, split: str = "eval", s
     if episodes < 1:
         raise ConfigError(f"--episodes must be at least 1, got {episodes}")
     restored = restore_run(run_dir, device=device)
+    behavior = restored.agent.behavior
+    if policy is not None:
+        from btrl.behavior.dreamer_v3 import EVAL_POLICIES
+
+        if not hasattr(behavior, "eval_policy"):
+            raise ConfigError(f"--policy needs a behaviour with an evaluation policy to choose (behavior="
+                              f"dreamer_v3); {type(behavior).__name__} always plays its mode")
+        if policy not in EVAL_POLICIES:
+            raise ConfigError(f"--policy must be one of {', '.join(EVAL_POLICIES)}, got {policy!r}")
+        behavior.eval_policy = policy
+    policy_name = getattr(behavior, "eval_policy", "mean")
     seed = int(restored.cfg.seed) + EVAL_SEED_OFFSET if seed is None else seed
     seed_everything(seed)  # the posterior samples of the filter draw from torch's RNG
     out_dir = Path(out) if out is not None else restored.run_dir / "eval"
-    stem = f"step{restored.env_step}_{split}_s{seed}"
+    stem = f"step{restored.env_step}_{split}_s{seed}" + ("" if policy_name == "mean" else f"_{policy_name}")
     env = restored.make_env(split, seed)
     returns, videos = [], []
     try:
@@ -70,8 +86,8 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, split: str = "eval", s
     finally:
         env.close()
     result = {"run": str(restored.run_dir), "env_step": restored.env_step, "split": split, "seed": seed,
-              "episodes": episodes, "mean": float(np.mean(returns)), "std": float(np.std(returns)),
-              "returns": returns, "videos": videos}
+              "policy": policy_name, "episodes": episodes, "mean": float(np.mean(returns)),
+              "std": float(np.std(returns)), "returns": returns, "videos": videos}
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{stem}.json"
     path.write_text(json.dumps(result, indent=1) + "\n")
@@ -88,18 +104,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="background videos: the held-out eval ones (default) or the training ones")
     parser.add_argument("--seed", type=int, default=None,
                         help="env and torch seed (default: the run's seed + 10000, as its training-time evaluations)")
+    parser.add_argument("--policy", choices=("mean", "sample"), default=None,
+                        help="dreamer_v3 only: play the actor's mean or a policy sample (DreamerV3's evaluation); "
+                             "default: the run's behavior.eval_policy")
     parser.add_argument("--no-video", dest="video", action="store_false", help="do not write .mp4 files")
     parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default: <run>/eval)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     args = parser.parse_args(argv)
     try:
         result = evaluate_run(args.run, episodes=args.episodes, split=args.split, seed=args.seed,
-                              video=args.video, out=args.out, device=args.device)
+                              video=args.video, out=args.out, device=args.device, policy=args.policy)
     except ConfigError as error:
         print(f"btrl-eval: error: {error}", file=sys.stderr)
         return 2
     print(f"btrl-eval: {result['run']} at env step {result['env_step']}, {result['episodes']} episode(s) on the "
-          f"{result['split']} videos (seed {result['seed']}): return {result['mean']:.1f} ± {result['std']:.1f}")
+          f"{result['split']} videos (seed {result['seed']}, {result['policy']} policy): "
+          f"return {result['mean']:.1f} ± {result['std']:.1f}")
     print(result["json"])
     for path in result["videos"]:
         print(path)

@@ -37,6 +37,7 @@ from btrl.world_model.fast import MaybeCompiled
 from btrl.world_model.rssm import RSSMState
 
 ACTOR_GRADS = ("reinforce", "backprop")
+EVAL_POLICIES = ("mean", "sample")
 
 
 def symlog(x: Tensor) -> Tensor:
@@ -212,12 +213,14 @@ class DreamerV3Behavior(nn.Module):
                  actor_grad: str = "reinforce", actor_mean_reg: float = 0.0, bins: int = 255,
                  slow_critic_rate: float = 0.02, slow_critic_reg: float = 1.0, slow_target: bool = False,
                  return_decay: float = 0.99, return_low: float = 5.0, return_high: float = 95.0,
-                 return_floor: float = 1.0, compile: bool = False):
+                 return_floor: float = 1.0, eval_policy: str = "mean", compile: bool = False):
         super().__init__()
         if horizon < 1:
             raise ConfigError(f"behavior.horizon must be a positive integer, got {horizon}")
         if not 0.0 <= gamma <= 1.0 or not 0.0 <= lambda_ <= 1.0:
             raise ConfigError(f"behavior.gamma and behavior.lambda_ must lie in [0, 1], got {gamma}, {lambda_}")
+        if eval_policy not in EVAL_POLICIES:
+            raise ConfigError(f"behavior.eval_policy must be one of {', '.join(EVAL_POLICIES)}, got {eval_policy!r}")
         if actor_grad not in ACTOR_GRADS:
             raise ConfigError(f"behavior.actor_grad must be one of {', '.join(ACTOR_GRADS)}, got {actor_grad!r}")
         if actor_entropy < 0 or actor_mean_reg < 0 or slow_critic_reg < 0 or not 0 < slow_critic_rate <= 1:
@@ -227,7 +230,7 @@ class DreamerV3Behavior(nn.Module):
         self.horizon, self.gamma, self.lambda_ = horizon, gamma, lambda_
         self.actor_entropy, self.actor_grad, self.actor_mean_reg = actor_entropy, actor_grad, actor_mean_reg
         self.slow_critic_rate, self.slow_critic_reg, self.slow_target = slow_critic_rate, slow_critic_reg, slow_target
-        self.action_dim = action_dim
+        self.action_dim, self.eval_policy = action_dim, eval_policy
         self.actor = BoundedNormalActor(feat_dim, action_dim, actor_units, actor_layers, min_std, max_std)
         self.critic = TwoHotCritic(feat_dim, critic_units, critic_layers, bins)
         # Not an optimizer's parameters (Agent.configure_optimizers takes actor and critic), but in the
@@ -335,7 +338,11 @@ class DreamerV3Behavior(nn.Module):
 
     @torch.no_grad()
     def act(self, feat: Tensor, explore: bool, noise: float, draws: Tensor | None = None) -> Tensor:
-        """Action for feat (N, F): a policy sample plus Gaussian `noise` (the Agent's), or the mean when evaluating."""
+        """Action for feat (N, F): a policy sample plus Gaussian `noise` (the Agent's); when evaluating, the
+        mean (`eval_policy=mean`, Dreamer v1's) or a policy sample without the extra noise (`sample`: DreamerV3's,
+        2023 Agent.policy mode='eval' and HEAD both sample)."""
         if not explore:
-            return self.actor.mode(feat)
+            if self.eval_policy == "mean":
+                return self.actor.mode(feat)
+            return exploring_action(self.actor, feat, self.action_dim, 0.0)
         return exploring_action(self.actor, feat, self.action_dim, noise, draws)
