@@ -3,6 +3,7 @@ evaluate:
   _target_: btrl.callbacks.Evaluate
   every: 10000         # env steps
   episodes: 5
+  extra_policies: []   # dreamer_v3: also play [mean] or [sample] and log eval/return_<policy>_policy beside eval/return
 checkpoint:
   _target_: btrl.callbacks.Checkpoint
   every: 10000         # env steps

@@ -11,6 +11,7 @@ import io
 import logging
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,15 +37,30 @@ def crossed(trainer: Any, every: int) -> bool:
 
 
 class Evaluate:
-    """Every `every` env steps (and at the end), `episodes` episodes on the eval videos with the actor's mode."""
+    """Every `every` env steps (and at the end), `episodes` episodes on the eval videos with the eval policy.
 
-    def __init__(self, every: int = 10_000, episodes: int = 5):
+    extra_policies: evaluation policies also played (as many episodes) and logged beside it, e.g. `[mean]` for a
+    dreamer_v3 run that evaluates with `sample` (DreamerV3's protocol next to Dreamer v1's, from the same run).
+    """
+
+    def __init__(self, every: int = 10_000, episodes: int = 5, extra_policies: Sequence[str] = ()):
         self.every, self.episodes = _positive("evaluate.every", every), _positive("evaluate.episodes", episodes)
+        self.extra_policies = list(extra_policies)
+        bad = [p for p in self.extra_policies if p not in ("mean", "sample")]
+        if bad:
+            raise ConfigError(f"callbacks.evaluate.extra_policies must name mean or sample, got {bad}")
         self.last_step: int | None = None
+
+    def on_fit_start(self, trainer: Any) -> None:
+        if self.extra_policies and not hasattr(trainer.agent.behavior, "eval_policy"):
+            raise ConfigError(f"callbacks.evaluate.extra_policies={self.extra_policies} needs a behaviour with an "
+                              f"eval_policy (behavior=dreamer_v3)")
 
     def _run(self, trainer: Any) -> None:
         # The first episode's frames are kept (a few MB) for LogVideo to show.
-        trainer.evaluate(self.episodes, record=True)
+        if trainer.evaluate(self.episodes, record=True):
+            for policy in self.extra_policies:
+                trainer.evaluate(self.episodes, policy=policy)
         self.last_step = trainer.env_step
 
     def on_env_step(self, trainer: Any) -> None:

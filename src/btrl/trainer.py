@@ -229,29 +229,45 @@ class Trainer:
 
     # ------------------------------------------------------------------------------- evaluation
     @torch.no_grad()
-    def evaluate(self, episodes: int, record: bool = False) -> dict[str, float]:
-        """Returns of `episodes` episodes on the eval videos with the actor's mode; frames of the first.
+    def evaluate(self, episodes: int, record: bool = False, policy: str | None = None) -> dict[str, float]:
+        """Returns of `episodes` episodes on the eval videos with the behaviour's eval policy; frames of the first.
 
+        policy: play this evaluation policy instead (`mean` or `sample`, behaviours with an `eval_policy`),
+        logged as `eval/return_<policy>_policy`, beside the run's own `eval/return`.
         A stop signal abandons the evaluation at once: nothing is logged (a partial evaluation is no row).
         """
         from btrl.evaluate import play_episode
 
+        behavior = self.agent.behavior
+        own_policy = getattr(behavior, "eval_policy", None)
+        if policy is not None and own_policy is None:
+            raise ConfigError(f"an evaluation with the {policy!r} policy needs a behaviour with an eval_policy "
+                              f"(behavior=dreamer_v3); {type(behavior).__name__} always plays its mode")
         returns, frames = [], None
-        for i in range(episodes):
-            played = play_episode(self.agent, self.eval_env, self.device, record=record and i == 0,
-                                  should_stop=lambda: self.should_stop)
-            if played is None:
-                log.info(f"env step {self.env_step}: evaluation abandoned by the stop signal")
-                return {}
-            returns.append(played[0])
-            frames = played[1] if i == 0 else frames
-        self.last_eval_return = float(np.mean(returns))
-        self.last_eval_frames = frames
-        result = {"eval/return": self.last_eval_return, "eval/return_std": float(np.std(returns)),
-                  "eval/episodes": float(episodes)}
+        try:
+            if policy is not None:
+                behavior.eval_policy = policy
+            for i in range(episodes):
+                played = play_episode(self.agent, self.eval_env, self.device, record=record and i == 0,
+                                      should_stop=lambda: self.should_stop)
+                if played is None:
+                    log.info(f"env step {self.env_step}: evaluation abandoned by the stop signal")
+                    return {}
+                returns.append(played[0])
+                frames = played[1] if i == 0 else frames
+        finally:
+            if policy is not None:
+                behavior.eval_policy = own_policy
+        key = "eval/return" if policy is None else f"eval/return_{policy}_policy"
+        if policy is None:
+            self.last_eval_return = float(np.mean(returns))
+            self.last_eval_frames = frames
+        result = {key: float(np.mean(returns)), f"{key}_std": float(np.std(returns))}
+        if policy is None:
+            result["eval/episodes"] = float(episodes)
         self.loggers.log_scalars(result, self.env_step)
-        log.info(f"env step {self.env_step}: eval return {self.last_eval_return:.1f} ± {np.std(returns):.1f} "
-                 f"({episodes} episodes)")
+        log.info(f"env step {self.env_step}: eval {key[5:].replace('_', ' ')} {result[key]:.1f} ± "
+                 f"{np.std(returns):.1f} ({episodes} episodes)")
         return result
 
     # ------------------------------------------------------------------------------- checkpoints
