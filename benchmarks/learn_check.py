@@ -41,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TASK, GOAL, LAST_EVALS = "cartpole_swingup", 3.0, 2
 # The return of a constant, saturated action on cartpole_swingup: where a stuck actor's evaluations land.
 PLATEAU = (70.0, 77.0)
+EVAL_TAG = "eval/return"  # what the runs' Evaluate callback logs with their own evaluation policy
 UPRIGHT_BIN = 10_000  # env steps per bin of the replay's upright share
 RANDOM_CACHE = ROOT / "benchmarks" / "random_baseline.json"
 RANDOM_SEED = 0
@@ -331,13 +332,13 @@ def label(run: Run, runs: list[Run]) -> str:
     return f"{run.objective} + {run.behavior}" if len({r.behavior for r in runs}) > 1 else run.objective
 
 
-def plot_curves(runs: list[Run], random: dict[str, dict], path: Path) -> None:
+def plot_curves(runs: list[Run], random: dict[str, dict], path: Path, tag: str = EVAL_TAG) -> None:
     """Mean eval return over seeds with its bootstrap band, one panel per background; random dotted, plateau grey."""
     from btrl.analysis import load_runs, plot_returns
 
     df = load_runs([r.dir for r in runs])
     df["objective"] = df["run"].map({str(r.dir): label(r, runs) for r in runs})
-    fig = plot_returns(df)
+    fig = plot_returns(df, tag=tag)
     axes = [ax for ax in fig.axes if ax.get_visible()]
     # plot_returns draws one panel per (task, background), sorted; our backgrounds sort the same way.
     for ax, background in zip(axes, sorted(random)):
@@ -402,6 +403,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--rescore-random", action="store_true", help="score the random policy again")
     parser.add_argument("--random-only", action="store_true", help="only score (and cache) the random baseline")
     parser.add_argument("--no-train", action="store_true", help="only score and plot existing runs in --out")
+    parser.add_argument("--eval-tag", default=EVAL_TAG, metavar="TAG",
+                        help=f"the evaluations to score (default {EVAL_TAG}; e.g. eval/return_mean_policy for "
+                             "callbacks.evaluate.extra_policies=[mean]); other tags write learn_check_<name>.*")
     parser.add_argument("--extra", nargs="*", default=[], metavar="OVERRIDE", help="more btrl-train overrides")
     return parser.parse_args(argv)
 
@@ -431,21 +435,23 @@ def main(argv: list[str] | None = None) -> int:
 
     from btrl.analysis import eval_returns, load_runs
 
-    evals = eval_returns(load_runs([r.dir for r in runs])).dropna(subset=["return"])
+    evals = eval_returns(load_runs([r.dir for r in runs]), tag=args.eval_tag).dropna(subset=["return"])
     rows = pd.concat([run_rows(evals, [r for r in runs if r.background == bg], random[bg]["mean"])
                       for bg in args.background], ignore_index=True)
     rows["train_seconds"] = rows["run_dir"].map({str(d): round(s, 1) for d, s in seconds.items()})
     groups = [g for bg in args.background
               for g in group_summary(rows[rows["background"] == bg], random[bg]["mean"])]
     print_summary(groups, random)
-    plot_curves(runs, random, out / "learn_check.png")
-    plot_finals(groups, random, out / "learn_check_finals.png")
+    # Scored by another tag (e.g. a dreamer_v3 run's mean policy beside its sampled one): files of their own.
+    stem = "learn_check" if args.eval_tag == EVAL_TAG else f"learn_check_{args.eval_tag.split('/')[-1]}"
+    plot_curves(runs, random, out / f"{stem}.png", tag=args.eval_tag)
+    plot_finals(groups, random, out / f"{stem}_finals.png")
     summary = {"task": TASK, "goal_ratio": GOAL, "last_evals": LAST_EVALS, "plateau": PLATEAU,
-               "experiment": args.experiment, "steps": args.steps, "extra": args.extra,
+               "experiment": args.experiment, "steps": args.steps, "extra": args.extra, "eval_tag": args.eval_tag,
                "random": {bg: {k: v for k, v in e.items() if k != "returns"} for bg, e in random.items()},
                "groups": groups, "runs": rows.to_dict(orient="records")}
-    (out / "learn_check.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"wrote {out / 'learn_check.png'}, {out / 'learn_check_finals.png'} and {out / 'learn_check.json'}")
+    (out / f"{stem}.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {out / f'{stem}.png'}, {out / f'{stem}_finals.png'} and {out / f'{stem}.json'}")
     return 0 if bool(rows["passed"].all()) else 1
 
 

@@ -85,3 +85,28 @@ def test_eval_of_a_folder_without_a_checkpoint_is_one_line(tmp_path):
 def test_eval_policy_choice_is_refused_for_a_behaviour_that_only_plays_its_mode(run_dir):
     proc = btrl_eval(str(run_dir), "--policy", "sample", "--no-video", check=False)
     assert proc.returncode == 2 and "--policy needs" in proc.stderr and "ActorCritic" in proc.stderr
+
+
+def test_a_dreamer_v3_run_logs_its_sampled_and_mean_policy_evaluations_and_btrl_eval_plays_either(tmp_path):
+    run_dir = tmp_path / "v3"
+    train("experiment=smoke", "behavior=dreamer_v3", "behavior.eval_policy=sample", "callbacks.evaluate.episodes=2",
+          "callbacks.evaluate.extra_policies=[mean]", "trainer.steps=200", "callbacks.evaluate.every=200",
+          f"hydra.run.dir={run_dir}")
+    evals = [m for m in read_metrics(run_dir) if any(k.startswith("eval/") for k in m)]
+    sampled = [m for m in evals if "eval/return" in m]
+    mean = [m for m in evals if "eval/return_mean_policy" in m]
+    assert [m["step"] for m in sampled] == [m["step"] for m in mean] == [200]
+    assert 0 <= sampled[0]["eval/return"] <= 50 and 0 <= mean[0]["eval/return_mean_policy"] <= 50
+    assert "eval/episodes" not in mean[0] and mean[0]["eval/return_mean_policy_std"] >= 0
+    for policy in ("mean", "sample"):
+        proc = btrl_eval(str(run_dir), "--episodes", "1", "--no-video", "--policy", policy)
+        assert f"{policy} policy" in proc.stdout
+    assert json.loads((run_dir / "eval" / "step200_eval_s10000.json").read_text())["policy"] == "mean"
+    assert json.loads((run_dir / "eval" / "step200_eval_s10000_sample.json").read_text())["policy"] == "sample"
+
+
+def test_extra_evaluation_policies_are_refused_for_dreamer_v1_before_training(tmp_path):
+    proc = train("experiment=smoke", "callbacks.evaluate.extra_policies=[mean]", "trainer.steps=200",
+                 f"hydra.run.dir={tmp_path / 'v1'}", check=False)
+    assert proc.returncode != 0 and "extra_policies" in proc.stderr and "dreamer_v3" in proc.stderr
+    assert not (tmp_path / "v1" / "metrics.jsonl").exists() or not read_metrics(tmp_path / "v1")

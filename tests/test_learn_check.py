@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cli import cli_env
+from cli import cli_env, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -118,6 +118,18 @@ def test_dry_run_compares_two_behaviors(tmp_path):
     again = subprocess.run(command + ["--no-train"], capture_output=True, text=True, env=cli_env(), cwd=ROOT,
                            timeout=300)
     assert again.returncode == proc.returncode, again.stderr[-3000:]
+    # Scored by another evaluation tag: its own files, the same runs, those evaluations.
+    rescored = (out / "learn_check.json").read_text()
+    other = subprocess.run(command + ["--no-train", "--eval-tag", "eval/return_std"], capture_output=True,
+                           text=True, env=cli_env(), cwd=ROOT, timeout=300)
+    assert other.returncode in (0, 1), other.stderr[-3000:]
+    by_std = json.loads((out / "learn_check_return_std.json").read_text())
+    assert by_std["eval_tag"] == "eval/return_std" and summary["eval_tag"] == "eval/return"
+    stds = {str(run_dir): [m["eval/return_std"] for m in read_metrics(Path(run_dir)) if "eval/return_std" in m]
+            for run_dir in (r["run_dir"] for r in summary["runs"])}
+    assert {r["run_dir"]: r["evals"] for r in by_std["runs"]} == {
+        k: list(np.round(v, 1)) for k, v in stds.items()}
+    assert (out / "learn_check.json").read_text() == rescored  # the default files left alone
 
 
 def test_threads_per_run_keep_the_callers_setting(monkeypatch):
