@@ -8,6 +8,9 @@ and the critic's value on the upright steps (pole within 60°) against the other
 swing-up's return but an agent that keeps to the plateau points at the behaviour learner; a model that
 predicts a small fraction of it, with a critic that values upright and hanging states alike, points at
 exploration: the replay never held the upright states (the learn check prints the replay's upright share).
+For a dreamer_v3 actor it also prints where its pre-tanh mean μ sits on each episode (percentiles, and the
+share of steps whose mean tanh μ is at the bound, > 0.99): at |μ| ≈ 3.7 tanh' ≈ 0.002, and the return can no
+longer move the mean.
 
   python benchmarks/swingup_probe.py runs/lc_v3_clean/dreamer_dreamer_v3_none_s0
   python benchmarks/swingup_probe.py <run> --episodes 3 --json out.json
@@ -27,6 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402,F401  (this checkout's src first on sys.path)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+
+from btrl.behavior.dreamer_v3 import BoundedNormalActor  # noqa: E402
 
 HORIZON = 15  # the imagination horizon of both behaviours
 UPRIGHT_COS = 0.5  # within 60° of upright
@@ -64,13 +69,19 @@ def beliefs(run, episode: dict[str, np.ndarray]) -> dict[str, float]:
                     for k in range(1, HORIZON + 1))  # (starts,): Σ_k r̂ of the prior k steps after each start
     real = np.array([reward[t + 1:t + HORIZON + 1].sum() for t in range(starts)])
     upright = episode["state"][:, 1] > UPRIGHT_COS
+    actor = {}
+    if isinstance(behavior.actor, BoundedNormalActor):  # dreamer_v3: where its pre-tanh mean μ sits (tanh' there)
+        raw_mean = behavior.actor(post)[0].float().numpy().ravel()  # (L·A,)
+        actor = {"pre_tanh_mean_percentiles": dict(zip(("p5", "p25", "p50", "p75", "p95"),
+                                                       np.percentile(raw_mean, [5, 25, 50, 75, 95]).round(3).tolist())),
+                 "saturated_share": float((np.abs(np.tanh(raw_mean)) > 0.99).mean())}
     return {"return": float(reward.sum()), "predicted_return": float(predicted[1:].sum()),
             "reward_mae": float(np.abs(predicted[1:] - reward[1:]).mean()),
             "open_loop_real": float(real.mean()), "open_loop_predicted": float(open_loop.mean()),
             "open_loop_corr": float(np.corrcoef(real, open_loop)[0, 1]) if real.std() > 0 else float("nan"),
             "upright_share": float(upright.mean()),
             "value_upright": float(value[upright].mean()) if upright.any() else float("nan"),
-            "value_other": float(value[~upright].mean()) if (~upright).any() else float("nan")}
+            "value_other": float(value[~upright].mean()) if (~upright).any() else float("nan"), **actor}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -106,9 +117,13 @@ def main(argv: list[str] | None = None) -> dict:
         for policy in results:
             r = {"seed": seed, **beliefs(run, episodes[policy][seed])}
             results[policy].append(r)
+            mu = r.get("pre_tanh_mean_percentiles")
+            mu_text = "" if mu is None else (f"  pre-tanh mean p5/p50/p95 {mu['p5']:.2f} / {mu['p50']:.2f} / "
+                                              f"{mu['p95']:.2f}, at the bound {r['saturated_share']:.0%}")
             print(f"{policy:8s} {seed:4d} {r['return']:7.1f} {r['predicted_return']:9.1f} {r['reward_mae']:10.3f} "
                   f"{r['open_loop_real']:9.2f} / {r['open_loop_predicted']:5.2f} ({r['open_loop_corr']:5.2f}) "
-                  f"{r['upright_share']:7.0%} {r['value_upright']:10.2f} / {r['value_other']:6.2f}", flush=True)
+                  f"{r['upright_share']:7.0%} {r['value_upright']:10.2f} / {r['value_other']:6.2f}{mu_text}",
+                  flush=True)
     report = {"run_dir": str(args.run_dir), "env_step": run.env_step, "horizon": HORIZON, "results": results}
     path = args.json or args.run_dir / "swingup_probe.json"
     path.write_text(json.dumps(report, indent=1) + "\n")
