@@ -17,6 +17,10 @@ What it changes against `actor_critic.py` (Dreamer v1), each piece with its sour
 - MLPs are Linear -> LayerNorm -> SiLU (2023 `norm: layer, act: silu`); the critic's output layer starts at
   zero (outscale 0.0), so its first predictions are exactly 0.
 
+Evaluation plays the actor's mean (Dreamer v1's protocol) unless `eval_policy="sample"`, as DreamerV3 (2023
+Agent.policy mode='eval' and HEAD both sample). `actor_mean_reg` (default 0) is not DreamerV3: SAC's pull of the
+pre-tanh mean towards 0, an option against a mean stuck at the bound.
+
 Not here: unimix (DreamerV3 mixes 1% uniform into *categorical* distributions, the discrete actions and
 latents; a continuous actor has none, its std floor plays that part), the replay-value loss of HEAD,
 a continuation head (DMC has no terminals: the discount is the constant `gamma` = 1 - 1/333), and
