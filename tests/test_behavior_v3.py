@@ -285,3 +285,22 @@ def test_smoke_run_with_dreamer_v3(tmp_path):
     ckpt = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
     assert ckpt["counters"]["update_step"] == 8
     assert "behavior.slow_critic.net.0.weight" in ckpt["agent"]
+
+
+def test_evaluating_with_switches_the_policy_for_the_block_only_and_refuses_what_cannot_be():
+    from btrl.behavior.dreamer_v3 import evaluating_with
+
+    behavior = _tiny_agent().behavior
+    with pytest.raises(RuntimeError):
+        with evaluating_with(behavior, "sample") as name:
+            assert name == "sample" and behavior.eval_policy == "sample"
+            raise RuntimeError("an episode failed")
+    assert behavior.eval_policy == "mean"  # restored after the failure
+    with evaluating_with(behavior, None) as name:
+        assert name == "mean"
+    with pytest.raises(ConfigError, match="--policy must be one of"):
+        with evaluating_with(behavior, "mode", "--policy"):
+            pass
+    with pytest.raises(ConfigError, match="ActorCritic always plays its mode"):
+        with evaluating_with(tiny_agent().behavior, "sample"):
+            pass

@@ -46,15 +46,13 @@ class Evaluate:
     def __init__(self, every: int = 10_000, episodes: int = 5, extra_policies: Sequence[str] = ()):
         self.every, self.episodes = _positive("evaluate.every", every), _positive("evaluate.episodes", episodes)
         self.extra_policies = list(extra_policies)
-        bad = [p for p in self.extra_policies if p not in ("mean", "sample")]
-        if bad:
-            raise ConfigError(f"callbacks.evaluate.extra_policies must name mean or sample, got {bad}")
         self.last_step: int | None = None
 
     def on_fit_start(self, trainer: Any) -> None:
-        if self.extra_policies and not hasattr(trainer.agent.behavior, "eval_policy"):
-            raise ConfigError(f"callbacks.evaluate.extra_policies={self.extra_policies} needs a behaviour with an "
-                              f"eval_policy (behavior=dreamer_v3)")
+        from btrl.behavior.dreamer_v3 import check_evaluation_policy
+
+        for policy in self.extra_policies:  # before the first update, not at the first evaluation
+            check_evaluation_policy(trainer.agent.behavior, policy, "callbacks.evaluate.extra_policies")
 
     def _run(self, trainer: Any) -> None:
         # The first episode's frames are kept (a few MB) for LogVideo to show.

@@ -53,6 +53,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, split: str = "eval", s
     policy: the behaviour's evaluation policy, `mean` or `sample` (behaviours with an `eval_policy`, i.e.
     dreamer_v3); None keeps the run's own.
     """
+    from btrl.behavior.dreamer_v3 import evaluating_with
     from btrl.loggers import write_mp4
     from btrl.restore import restore_run
     from btrl.trainer import seed_everything
@@ -60,29 +61,19 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, split: str = "eval", s
     if episodes < 1:
         raise ConfigError(f"--episodes must be at least 1, got {episodes}")
     restored = restore_run(run_dir, device=device)
-    behavior = restored.agent.behavior
-    if policy is not None:
-        from btrl.behavior.dreamer_v3 import EVAL_POLICIES
-
-        if not hasattr(behavior, "eval_policy"):
-            raise ConfigError(f"--policy needs a behaviour with an evaluation policy to choose (behavior="
-                              f"dreamer_v3); {type(behavior).__name__} always plays its mode")
-        if policy not in EVAL_POLICIES:
-            raise ConfigError(f"--policy must be one of {', '.join(EVAL_POLICIES)}, got {policy!r}")
-        behavior.eval_policy = policy
-    policy_name = getattr(behavior, "eval_policy", "mean")
     seed = int(restored.cfg.seed) + EVAL_SEED_OFFSET if seed is None else seed
     seed_everything(seed)  # the posterior samples of the filter draw from torch's RNG
     out_dir = Path(out) if out is not None else restored.run_dir / "eval"
-    stem = f"step{restored.env_step}_{split}_s{seed}" + ("" if policy_name == "mean" else f"_{policy_name}")
     env = restored.make_env(split, seed)
     returns, videos = [], []
     try:
-        for i in range(episodes):
-            total, frames = play_episode(restored.agent, env, torch.device(device), record=video)
-            returns.append(total)
-            if video:
-                videos.append(str(write_mp4(out_dir / f"{stem}_ep{i}.mp4", frames, VIDEO_FPS)))
+        with evaluating_with(restored.agent.behavior, policy, "--policy") as policy_name:
+            stem = f"step{restored.env_step}_{split}_s{seed}" + ("" if policy_name == "mean" else f"_{policy_name}")
+            for i in range(episodes):
+                total, frames = play_episode(restored.agent, env, torch.device(device), record=video)
+                returns.append(total)
+                if video:
+                    videos.append(str(write_mp4(out_dir / f"{stem}_ep{i}.mp4", frames, VIDEO_FPS)))
     finally:
         env.close()
     result = {"run": str(restored.run_dir), "env_step": restored.env_step, "split": split, "seed": seed,

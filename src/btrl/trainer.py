@@ -236,17 +236,11 @@ class Trainer:
         logged as `eval/return_<policy>_policy`, beside the run's own `eval/return`.
         A stop signal abandons the evaluation at once: nothing is logged (a partial evaluation is no row).
         """
+        from btrl.behavior.dreamer_v3 import evaluating_with
         from btrl.evaluate import play_episode
 
-        behavior = self.agent.behavior
-        own_policy = getattr(behavior, "eval_policy", None)
-        if policy is not None and own_policy is None:
-            raise ConfigError(f"an evaluation with the {policy!r} policy needs a behaviour with an eval_policy "
-                              f"(behavior=dreamer_v3); {type(behavior).__name__} always plays its mode")
         returns, frames = [], None
-        try:
-            if policy is not None:
-                behavior.eval_policy = policy
+        with evaluating_with(self.agent.behavior, policy, "an evaluation's policy"):
             for i in range(episodes):
                 played = play_episode(self.agent, self.eval_env, self.device, record=record and i == 0,
                                       should_stop=lambda: self.should_stop)
@@ -255,15 +249,10 @@ class Trainer:
                     return {}
                 returns.append(played[0])
                 frames = played[1] if i == 0 else frames
-        finally:
-            if policy is not None:
-                behavior.eval_policy = own_policy
         key = "eval/return" if policy is None else f"eval/return_{policy}_policy"
-        if policy is None:
-            self.last_eval_return = float(np.mean(returns))
-            self.last_eval_frames = frames
         result = {key: float(np.mean(returns)), f"{key}_std": float(np.std(returns))}
-        if policy is None:
+        if policy is None:  # the run's own evaluation: what the progress bar and LogVideo show
+            self.last_eval_return, self.last_eval_frames = result[key], frames
             result["eval/episodes"] = float(episodes)
         self.loggers.log_scalars(result, self.env_step)
         log.info(f"env step {self.env_step}: eval {key[5:].replace('_', ' ')} {result[key]:.1f} ± "

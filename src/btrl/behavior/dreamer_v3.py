@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor, nn
@@ -42,6 +44,32 @@ from btrl.world_model.rssm import RSSMState
 
 ACTOR_GRADS = ("reinforce", "backprop")
 EVAL_POLICIES = ("mean", "sample")
+
+
+def check_evaluation_policy(behavior: nn.Module, policy: str, source: str) -> None:
+    """Refuse (ConfigError, naming `source`) a policy that is not one of EVAL_POLICIES, or a behaviour without one."""
+    if policy not in EVAL_POLICIES:
+        raise ConfigError(f"{source} must be one of {', '.join(EVAL_POLICIES)}, got {policy!r}")
+    if not hasattr(behavior, "eval_policy"):
+        raise ConfigError(f"{source} needs a behaviour with an evaluation policy to choose (behavior=dreamer_v3); "
+                          f"{type(behavior).__name__} always plays its mode")
+
+
+@contextmanager
+def evaluating_with(behavior: nn.Module, policy: str | None, source: str = "policy") -> Iterator[str]:
+    """Within the block `behavior` evaluates with `policy`, its own again after; yields the policy's name.
+
+    None keeps the behaviour's own (`mean` for one without an eval_policy, as Dreamer v1's always plays its mode).
+    """
+    if policy is None:
+        yield getattr(behavior, "eval_policy", "mean")
+        return
+    check_evaluation_policy(behavior, policy, source)
+    own, behavior.eval_policy = behavior.eval_policy, policy
+    try:
+        yield policy
+    finally:
+        behavior.eval_policy = own
 
 
 def symlog(x: Tensor) -> Tensor:
