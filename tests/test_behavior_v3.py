@@ -304,3 +304,31 @@ def test_evaluating_with_switches_the_policy_for_the_block_only_and_refuses_what
     with pytest.raises(ConfigError, match="ActorCritic always plays its mode"):
         with evaluating_with(tiny_agent().behavior, "sample"):
             pass
+
+
+@pytest.mark.parametrize("behavior_updates", [1, 3])
+def test_behavior_updates_step_the_actor_and_critic_that_often_per_world_model_update(behavior_updates):
+    import types
+
+    from btrl.trainer import Trainer
+
+    trainer = Trainer(device="cpu", behavior_updates=behavior_updates)
+    trainer.agent = tiny_agent(DreamerV3Behavior)
+    trainer.optimizers = trainer.agent.configure_optimizers()
+    trainer.replay = types.SimpleNamespace(sample=lambda b, t: _batch())
+    metrics = trainer.update()
+    steps = {name: int(next(iter(spec.optimizer.state.values()))["step"])
+             for name, spec in trainer.optimizers.items()}
+    assert steps == {"model": 1, "actor": behavior_updates, "critic": behavior_updates}
+    assert trainer.update_step == 1  # one update on the schedule, however many behaviour steps it holds
+    assert {"grad_norm/model", "grad_norm/actor", "loss/actor"} <= set(metrics)
+
+
+def test_behavior_step_needs_a_training_step_first_and_bad_counts_are_refused():
+    from btrl.trainer import Trainer
+
+    with pytest.raises(RuntimeError, match="training_step first"):
+        tiny_agent(DreamerV3Behavior).behavior_step()
+    for bad in (0, -1, 1.5):
+        with pytest.raises(ConfigError, match="trainer.behavior_updates"):
+            Trainer(device="cpu", behavior_updates=bad)

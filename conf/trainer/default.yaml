@@ -7,6 +7,7 @@ train_ratio: 0.1       # updates per env step: 100 updates per 1000 env steps
 pretrain: 0            # extra updates on the prefill data before the policy first collects
 batch_size: 50
 batch_length: 50
+behavior_updates: 1    # actor-critic updates per world-model update (the extra ones imagine again from its batch)
 log_every: 100         # updates
 precision: "32"        # or bf16 (autocast)
 max_nonfinite: 10      # consecutive skipped updates before the run stops

@@ -46,6 +46,7 @@ class Agent(nn.Module):
         self.adam_eps, self.grad_clip, self.expl_noise = adam_eps, grad_clip, expl_noise
         # β of the collection noise's spectrum (btrl.noise); the Collector draws it, since it knows the episodes.
         self.noise_color = float(noise_color)
+        self.imagination_starts = None  # the last training_step's posterior states (detached)
         if compile:
             self.compile_steps(compile_mode)
 
@@ -78,11 +79,25 @@ class Agent(nn.Module):
                       ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """Losses keyed like `configure_optimizers()`, and detached metrics."""
         model_loss, metrics, post = self.world_model.loss(batch, diagnostics=diagnostics)
-        actor_loss, critic_loss, behavior_metrics = self.behavior.loss(self.world_model, post)
+        # Kept for behavior_step: further actor-critic updates imagine again from these starts.
+        self.imagination_starts = post.detach()
+        behavior_losses, behavior_metrics = self.behavior_step()
         metrics.update(behavior_metrics)
+        return {"model": model_loss, **behavior_losses}, metrics
+
+    def behavior_step(self) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Actor and critic losses from a fresh imagination from the last `training_step`'s posterior states.
+
+        The Trainer calls it `trainer.behavior_updates - 1` more times per world-model update: each call draws
+        new imagined rollouts (state and action samples), so the actor-critic learns more per batch while the
+        world model, which costs 4/5 of an update at experiment=cpu, trains once.
+        """
+        if self.imagination_starts is None:
+            raise RuntimeError("Agent.behavior_step needs the posterior states of a training_step first")
+        actor_loss, critic_loss, metrics = self.behavior.loss(self.world_model, self.imagination_starts)
         metrics["loss/actor"] = actor_loss.detach()
         metrics["loss/critic"] = critic_loss.detach()
-        return {"model": model_loss, "actor": actor_loss, "critic": critic_loss}, metrics
+        return {"actor": actor_loss, "critic": critic_loss}, metrics
 
     def initial_state(self, batch_size: int, device: torch.device) -> tuple:
         """Recurrent state of the policy before an episode's first observation."""

@@ -49,10 +49,11 @@ class Trainer:
 
     def __init__(self, steps: int = 500_000, prefill: int = 5000, train_every: int = 1000,
                  train_ratio: float = 0.1, pretrain: int = 0, batch_size: int = 50, batch_length: int = 50,
-                 log_every: int = 100, precision: str = "32", max_nonfinite: int = 10,
+                 behavior_updates: int = 1, log_every: int = 100, precision: str = "32", max_nonfinite: int = 10,
                  num_envs: int = 1, device: str = "auto", callbacks: Iterable[Any] = (), label: str | None = None):
         for name, value in {"steps": steps, "train_every": train_every, "batch_size": batch_size,
-                            "batch_length": batch_length, "log_every": log_every,
+                            "batch_length": batch_length, "behavior_updates": behavior_updates,
+                            "log_every": log_every,
                             "max_nonfinite": max_nonfinite, "num_envs": num_envs}.items():
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ConfigError(f"trainer.{name} must be a positive integer, got {value!r}")
@@ -66,6 +67,7 @@ class Trainer:
         self.steps, self.prefill, self.train_every, self.train_ratio = steps, prefill, train_every, train_ratio
         self.pretrain = pretrain
         self.batch_size, self.batch_length, self.log_every = batch_size, batch_length, log_every
+        self.behavior_updates = behavior_updates  # actor-critic updates per world-model update
         self.precision, self.max_nonfinite, self.num_envs = precision, max_nonfinite, num_envs
         self.device = resolve_device(device)
         self.callbacks = list(callbacks)
@@ -173,32 +175,46 @@ class Trainer:
         return {k: torch.as_tensor(v).to(self.device, non_blocking=True) for k, v in batch.items()}
 
     def update(self) -> dict[str, Tensor]:
-        """One update of every optimizer on a fresh batch; skips it when anything is non-finite."""
+        """One update of every optimizer on a fresh batch, then `behavior_updates - 1` more of the actor and
+        critic from the same batch's posterior states; skips any update in which something is non-finite."""
         log_now = (self.update_step + 1) % self.log_every == 0
         batch = self._batch_to_device(self.replay.sample(self.batch_size, self.batch_length))
-        autocast = torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
-        with autocast:
+        with self._autocast():
             losses, metrics = self.agent.training_step(batch, diagnostics=log_now)
         self._call("on_before_backward", losses=losses)
-        for spec in self.optimizers.values():
-            spec.optimizer.zero_grad(set_to_none=True)
-        # One backward for all: each loss's graph reaches only its own optimizer's parameters
-        # (the behaviour learner freezes the world model and critic while it imagines).
-        torch.stack([loss.float() for loss in losses.values()]).sum().backward()
-        norms = {name: torch.nn.utils.clip_grad_norm_(spec.params, spec.clip)
-                 for name, spec in self.optimizers.items()}
-        health = torch.stack([*(loss.detach().float() for loss in losses.values()), *norms.values()])
-        if bool(torch.isfinite(health).all()):  # the one host sync of an update
-            for spec in self.optimizers.values():
-                spec.optimizer.step()
-            self.nonfinite_streak = 0
-        else:
-            self._skip_update(losses, norms)
+        norms = self._step(losses)
+        for _ in range(self.behavior_updates - 1):
+            with self._autocast():
+                behavior_losses, behavior_metrics = self.agent.behavior_step()
+            norms.update(self._step(behavior_losses))
+            metrics.update(behavior_metrics)  # the last behaviour update's, as logged for one update
         self.update_step += 1
         metrics.update({f"grad_norm/{name}": norm.detach() for name, norm in norms.items()})
         if log_now:
             self._log_update(metrics)
         return metrics
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
+
+    def _step(self, losses: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Backward, clip and step the optimizers named in `losses` (or skip them all if anything is
+        non-finite); returns their gradient norms."""
+        specs = {name: self.optimizers[name] for name in losses}
+        for spec in specs.values():
+            spec.optimizer.zero_grad(set_to_none=True)
+        # One backward for all: each loss's graph reaches only its own optimizer's parameters
+        # (the behaviour learner freezes the world model and critic while it imagines).
+        torch.stack([loss.float() for loss in losses.values()]).sum().backward()
+        norms = {name: torch.nn.utils.clip_grad_norm_(spec.params, spec.clip) for name, spec in specs.items()}
+        health = torch.stack([*(loss.detach().float() for loss in losses.values()), *norms.values()])
+        if bool(torch.isfinite(health).all()):  # the one host sync of an optimizer step
+            for spec in specs.values():
+                spec.optimizer.step()
+            self.nonfinite_streak = 0
+        else:
+            self._skip_update(losses, norms)
+        return norms
 
     def _skip_update(self, losses: dict[str, Tensor], norms: dict[str, Tensor]) -> None:
         for spec in self.optimizers.values():
