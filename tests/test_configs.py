@@ -76,7 +76,11 @@ def test_experiment_composes_and_validates(experiment):
         assert callable(instantiate(cfg[part]))
 
 
-@pytest.mark.parametrize("experiment", EXPERIMENTS)
+# Experiments that choose their behaviour learner (and set its options); every other one leaves Dreamer v1's.
+BEHAVIOR_EXPERIMENTS: dict[str, str] = {}
+
+
+@pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if e not in BEHAVIOR_EXPERIMENTS])
 def test_experiment_composes_with_every_behavior(experiment):
     for behavior in options("behavior"):
         cfg = compose_cfg(f"experiment={experiment}", f"behavior={behavior}")
@@ -86,6 +90,14 @@ def test_experiment_composes_with_every_behavior(experiment):
         assert isinstance(instantiate(cfg.behavior)(feat_dim=8, action_dim=2), torch.nn.Module)
     # Dreamer v1 stays the default.
     assert compose_cfg(f"experiment={experiment}").behavior._target_ == "btrl.behavior.ActorCritic"
+
+
+def test_a_setting_its_target_does_not_take_is_refused_for_any_part():
+    cfg = compose_cfg("experiment=smoke")
+    OmegaConf.set_struct(cfg, False)
+    cfg.model.actor_mean_reg = 0.1
+    with pytest.raises(ConfigError, match=r"model\.actor_mean_reg is not a setting of btrl\.world_model\.WorldModel"):
+        validate(cfg)
 
 
 @pytest.mark.parametrize("experiment", FIGURE_EXPERIMENTS)

@@ -94,6 +94,36 @@ def validate(cfg: DictConfig) -> None:
                           f"({frames} frames = env.episode_length / env.action_repeat + 1)")
     _check_task_and_background(cfg)
     _check_loggers(cfg)
+    _check_settings_fit_their_targets(cfg)
+
+
+# Hydra's own keys of a node, not arguments of its target.
+_HYDRA_KEYS = {"_target_", "_partial_", "_recursive_", "_convert_", "_args_"}
+
+
+def _check_settings_fit_their_targets(cfg: DictConfig) -> None:
+    """Every key of a swappable part is an argument of its `_target_`: a setting of one option carried to
+    another (experiment=cpu_v3 behavior=dreamer_v1) fails here in one line, not as a TypeError mid-build."""
+    import inspect
+
+    from hydra.utils import get_object
+
+    for part in ("model", "objective", "behavior", "agent", "trainer"):
+        node = _select(cfg, part)
+        target = None if node is None else node.get("_target_")
+        if target is None:
+            continue
+        try:
+            params = inspect.signature(get_object(target)).parameters
+        except (ImportError, AttributeError, ValueError, TypeError):
+            continue  # an unimportable target is reported where it is built, with Hydra's own message
+        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+            continue
+        unknown = [k for k in node if k not in params and k not in _HYDRA_KEYS]
+        if unknown:
+            hint = " (dreamer_v1 and dreamer_v3 take different settings)" if part == "behavior" else ""
+            raise ConfigError(f"{part}.{unknown[0]} is not a setting of {target}: an experiment or override "
+                              f"meant for another {part} option sets it{hint}")
 
 
 def _check_loggers(cfg: DictConfig) -> None:
