@@ -103,7 +103,7 @@ _HYDRA_KEYS = {"_target_", "_partial_", "_recursive_", "_convert_", "_args_"}
 
 def _check_settings_fit_their_targets(cfg: DictConfig) -> None:
     """Every key of a swappable part is an argument of its `_target_`: a setting of one option carried to
-    another (experiment=cpu_v3 behavior=dreamer_v1) fails here in one line, not as a TypeError mid-build."""
+    another (behavior.actor_mean_reg with behavior=dreamer_v1) fails here in one line, not as a TypeError mid-build."""
     import inspect
 
     from hydra.utils import get_object
