@@ -77,7 +77,7 @@ def test_experiment_composes_and_validates(experiment):
 
 
 # Experiments that choose their behaviour learner (and set its options); every other one leaves Dreamer v1's.
-BEHAVIOR_EXPERIMENTS: dict[str, str] = {}
+BEHAVIOR_EXPERIMENTS = {"cpu_v3": "btrl.behavior.DreamerV3Behavior"}
 
 
 @pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if e not in BEHAVIOR_EXPERIMENTS])
@@ -90,6 +90,19 @@ def test_experiment_composes_with_every_behavior(experiment):
         assert isinstance(instantiate(cfg.behavior)(feat_dim=8, action_dim=2), torch.nn.Module)
     # Dreamer v1 stays the default.
     assert compose_cfg(f"experiment={experiment}").behavior._target_ == "btrl.behavior.ActorCritic"
+
+
+def test_cpu_v3_is_cpu_with_the_dreamer_v3_settings_it_names():
+    cfg = compose_cfg("experiment=cpu_v3")
+    assert cfg.behavior._target_ == BEHAVIOR_EXPERIMENTS["cpu_v3"]
+    validate(cfg)
+    by_hand = compose_cfg("experiment=cpu", "behavior=dreamer_v3", "agent.actor_lr=3e-4", "agent.critic_lr=1e-3",
+                          "behavior.gamma=0.99", "behavior.actor_mean_reg=1e-2", "behavior.eval_policy=sample",
+                          "callbacks.evaluate.extra_policies=[mean]")
+    assert OmegaConf.to_container(cfg) == OmegaConf.to_container(by_hand)
+    # Its behaviour settings do not fit Dreamer v1's learner: one line, before anything is built.
+    with pytest.raises(ConfigError, match=r"behavior\.actor_mean_reg is not a setting of btrl\.behavior\.ActorCritic"):
+        validate(compose_cfg("experiment=cpu_v3", "behavior=dreamer_v1"))
 
 
 def test_a_setting_its_target_does_not_take_is_refused_for_any_part():
