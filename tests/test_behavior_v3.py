@@ -332,3 +332,23 @@ def test_behavior_step_needs_a_training_step_first_and_bad_counts_are_refused():
     for bad in (0, -1, 1.5):
         with pytest.raises(ConfigError, match="trainer.behavior_updates"):
             Trainer(device="cpu", behavior_updates=bad)
+
+
+def test_a_run_whose_model_stays_non_finite_still_stops_with_extra_behavior_updates(tmp_path):
+    # The streak counts updates: finite behaviour steps after a skipped world-model step must not reset it.
+    import types
+
+    from btrl.callbacks import InjectNonFinite
+    from btrl.trainer import NonFiniteError, Trainer
+
+    trainer = Trainer(device="cpu", behavior_updates=3, max_nonfinite=2, callbacks=[InjectNonFinite(every_from=0)])
+    trainer.agent = tiny_agent(DreamerV3Behavior)
+    trainer.optimizers = trainer.agent.configure_optimizers()
+    trainer.replay = types.SimpleNamespace(sample=lambda b, t: _batch())
+    trainer.loggers = types.SimpleNamespace(log_scalars=lambda *a, **k: None)
+    trainer.run_dir = tmp_path
+    trainer.update()
+    assert trainer.nonfinite_streak == 1 and trainer.skipped_updates == 1
+    assert not trainer.optimizers["actor"].optimizer.state  # nothing stepped in a skipped update
+    with pytest.raises(NonFiniteError, match="2 updates in a row"):
+        trainer.update()

@@ -121,9 +121,8 @@ def _check_settings_fit_their_targets(cfg: DictConfig) -> None:
             continue
         unknown = [k for k in node if k not in params and k not in _HYDRA_KEYS]
         if unknown:
-            hint = " (dreamer_v1 and dreamer_v3 take different settings)" if part == "behavior" else ""
             raise ConfigError(f"{part}.{unknown[0]} is not a setting of {target}: an experiment or override "
-                              f"meant for another {part} option sets it{hint}")
+                              f"meant for another {part} option sets it")
 
 
 def _check_loggers(cfg: DictConfig) -> None:

@@ -176,18 +176,26 @@ class Trainer:
 
     def update(self) -> dict[str, Tensor]:
         """One update of every optimizer on a fresh batch, then `behavior_updates - 1` more of the actor and
-        critic from the same batch's posterior states; skips any update in which something is non-finite."""
+        critic from the same batch's posterior states. Anything non-finite skips the rest of the update (the
+        consecutive-skip count is of updates, not of optimizer steps)."""
         log_now = (self.update_step + 1) % self.log_every == 0
         batch = self._batch_to_device(self.replay.sample(self.batch_size, self.batch_length))
         with self._autocast():
             losses, metrics = self.agent.training_step(batch, diagnostics=log_now)
         self._call("on_before_backward", losses=losses)
-        norms = self._step(losses)
+        norms, finite = self._step(losses)
         for _ in range(self.behavior_updates - 1):
+            if not finite:
+                break
             with self._autocast():
-                behavior_losses, behavior_metrics = self.agent.behavior_step()
-            norms.update(self._step(behavior_losses))
+                losses, behavior_metrics = self.agent.behavior_step()
+            step_norms, finite = self._step(losses)
+            norms.update(step_norms)
             metrics.update(behavior_metrics)  # the last behaviour update's, as logged for one update
+        if finite:
+            self.nonfinite_streak = 0
+        else:
+            self._skip_update(losses, norms)
         self.update_step += 1
         metrics.update({f"grad_norm/{name}": norm.detach() for name, norm in norms.items()})
         if log_now:
@@ -197,9 +205,9 @@ class Trainer:
     def _autocast(self) -> contextlib.AbstractContextManager:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
-    def _step(self, losses: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Backward, clip and step the optimizers named in `losses` (or skip them all if anything is
-        non-finite); returns their gradient norms."""
+    def _step(self, losses: dict[str, Tensor]) -> tuple[dict[str, Tensor], bool]:
+        """Backward and clip for the optimizers named in `losses`, and their step if every loss and gradient
+        norm is finite; returns the norms and whether it stepped."""
         specs = {name: self.optimizers[name] for name in losses}
         for spec in specs.values():
             spec.optimizer.zero_grad(set_to_none=True)
@@ -208,13 +216,11 @@ class Trainer:
         torch.stack([loss.float() for loss in losses.values()]).sum().backward()
         norms = {name: torch.nn.utils.clip_grad_norm_(spec.params, spec.clip) for name, spec in specs.items()}
         health = torch.stack([*(loss.detach().float() for loss in losses.values()), *norms.values()])
-        if bool(torch.isfinite(health).all()):  # the one host sync of an optimizer step
+        finite = bool(torch.isfinite(health).all())  # the one host sync of an optimizer step
+        if finite:
             for spec in specs.values():
                 spec.optimizer.step()
-            self.nonfinite_streak = 0
-        else:
-            self._skip_update(losses, norms)
-        return norms
+        return norms, finite
 
     def _skip_update(self, losses: dict[str, Tensor], norms: dict[str, Tensor]) -> None:
         for spec in self.optimizers.values():
