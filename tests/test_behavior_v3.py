@@ -106,9 +106,9 @@ def _tiny_agent(**behavior_kwargs):
     return tiny_agent(DreamerV3Behavior, **behavior_kwargs)
 
 
-@pytest.mark.parametrize("actor_grad", ["reinforce", "backprop"])
-def test_actor_step_leaves_world_model_and_critic_unchanged(actor_grad):
-    agent = _tiny_agent(actor_grad=actor_grad)
+@pytest.mark.parametrize("actor_grad,replay_value", [("reinforce", 0.0), ("backprop", 0.0), ("reinforce", 0.3)])
+def test_actor_step_leaves_world_model_and_critic_unchanged(actor_grad, replay_value):
+    agent = _tiny_agent(actor_grad=actor_grad, replay_value=replay_value)
     optimizers = agent.configure_optimizers()
     losses, _ = agent.training_step(_batch())
     before = {n: p.detach().clone() for n, p in agent.named_parameters()}
@@ -123,9 +123,10 @@ def test_actor_step_leaves_world_model_and_critic_unchanged(actor_grad):
             assert torch.equal(before[name], p.detach()), f"{name} changed in an actor step"
 
 
-@pytest.mark.parametrize("actor_grad", ["reinforce", "backprop"])
-def test_critic_loss_reaches_only_the_critic(actor_grad):
-    agent = _tiny_agent(actor_grad=actor_grad)
+@pytest.mark.parametrize("actor_grad,replay_value", [("reinforce", 0.0), ("backprop", 0.0), ("reinforce", 0.3),
+                                                     ("backprop", 0.3)])
+def test_critic_loss_reaches_only_the_critic(actor_grad, replay_value):
+    agent = _tiny_agent(actor_grad=actor_grad, replay_value=replay_value)
     losses, _ = agent.training_step(_batch())
     losses["critic"].backward()
     for name, p in agent.named_parameters():
@@ -157,9 +158,72 @@ def test_metrics_and_config_refusals():
     assert metrics["actor/return_scale"].item() == 1.0  # the floor: a fresh model's returns are tiny
     for kwargs, match in (({"actor_grad": "pathwise"}, "actor_grad"), ({"min_std": 1.0}, "min_std"),
                           ({"actor_entropy": -1.0}, "actor_entropy"), ({"return_low": 99.0}, "percentiles"),
-                          ({"actor_mean_reg": -1.0}, "actor_mean_reg"), ({"eval_policy": "mode"}, "eval_policy")):
+                          ({"actor_mean_reg": -1.0}, "actor_mean_reg"), ({"eval_policy": "mode"}, "eval_policy"),
+                          ({"replay_value": -0.3}, "replay_value")):
         with pytest.raises(ConfigError, match=match):
             DreamerV3Behavior(8, 2, **kwargs)
+
+
+# ------------------------------------------------------------------------------------- replay value
+def test_replay_value_targets_are_lambda_returns_of_the_real_rewards_bootstrapped_from_imagination():
+    """G_t = r_{t+1} + γ((1 − λ) boot_{t+1} + λ G_{t+1}), G_{T-1} = boot_{T-1}, against a numpy loop."""
+    torch.manual_seed(3)
+    behavior = DreamerV3Behavior(12, 2, gamma=0.9, lambda_=0.8, critic_units=16, critic_layers=2, replay_value=0.3)
+    b, t = 3, 6
+    replay = RSSMState(torch.zeros(b, t, 4), torch.ones(b, t, 4), torch.randn(b, t, 4), torch.randn(b, t, 8))
+    reward = torch.rand(b, t) * 5
+    imagined = torch.randn(b * t) * 10  # the imagined λ-return at each replayed state, (B·T,) row-major
+    loss, targets = behavior.replay_value_loss(replay, reward, imagined)
+    boot, r = imagined.reshape(b, t).numpy().astype(np.float64), reward.numpy().astype(np.float64)
+    expected = np.zeros((t - 1, b))
+    following = boot[:, t - 1]
+    for step in reversed(range(t - 1)):
+        following = r[:, step + 1] + 0.9 * (0.2 * boot[:, step + 1] + 0.8 * following)
+        expected[step] = following
+    np.testing.assert_allclose(targets.numpy(), expected, rtol=1e-5, atol=1e-5)
+    # The loss: the critic's cross-entropy at state t towards G_t, plus the pull towards the slow critic.
+    states = replay.feat.transpose(0, 1)[:-1]
+    logits = behavior.critic.logits(states)
+    manual = behavior.critic.cross_entropy(logits, targets) + behavior.critic.cross_entropy(
+        logits, behavior.slow_critic(states))
+    torch.testing.assert_close(loss, manual.mean())
+    with pytest.raises(ValueError, match="replay_reward"):
+        behavior.replay_value_loss(replay, reward[:, :-1], imagined)
+
+
+def test_replay_value_adds_its_weighted_loss_to_the_critic_only():
+    losses = {}
+    for replay_value in (0.0, 0.5):
+        agent = _tiny_agent(replay_value=replay_value)
+        torch.manual_seed(7)  # the same imagined rollouts in both
+        out, metrics = agent.training_step(_batch())
+        losses[replay_value] = {k: v.detach() for k, v in out.items()}
+    assert "critic/replay_loss" in metrics and metrics["critic/replay_loss"] > 0
+    torch.testing.assert_close(losses[0.5]["critic"], losses[0.0]["critic"] + 0.5 * metrics["critic/replay_loss"])
+    torch.testing.assert_close(losses[0.5]["actor"], losses[0.0]["actor"])
+    torch.testing.assert_close(losses[0.5]["model"], losses[0.0]["model"])
+    agent = _tiny_agent(replay_value=0.5)
+    _, _, post = agent.world_model.loss(_batch())
+    with pytest.raises(ValueError, match="replayed rewards"):
+        agent.behavior.loss(agent.world_model, post)
+
+
+def test_replay_value_teaches_the_critic_what_the_environment_paid():
+    """Trained on the replay loss alone, with a reward of 1 every step and imagination booting at 0, the critic's
+    values at the replayed states approach the targets' λ-returns (1 + γλ + ... : the first state the most)."""
+    torch.manual_seed(0)
+    behavior = DreamerV3Behavior(12, 2, gamma=0.9, lambda_=0.95, critic_units=32, critic_layers=2,
+                                 replay_value=1.0, slow_critic_reg=0.0)
+    replay = RSSMState(torch.zeros(4, 8, 4), torch.ones(4, 8, 4), torch.randn(4, 8, 4), torch.randn(4, 8, 8))
+    optimizer = torch.optim.Adam(behavior.critic.parameters(), lr=3e-3)
+    for _ in range(400):
+        loss, targets = behavior.replay_value_loss(replay, torch.ones(4, 8), torch.zeros(32))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    values = behavior.critic(replay.feat.transpose(0, 1)[:-1])
+    assert targets[0, 0] > 4 and targets[-1, 0] == pytest.approx(1.0)
+    torch.testing.assert_close(values, targets, rtol=0.05, atol=0.05)
 
 
 def test_act_modes_stay_in_the_box():

@@ -25,5 +25,7 @@ return_decay: 0.99
 return_low: 5.0
 return_high: 95.0
 return_floor: 1.0
+# > 0: the critic also learns at the replayed states from the real rewards (DreamerV3 HEAD's repval loss, 0.3)
+replay_value: 0.0
 # Evaluation: the actor's mean (Dreamer v1's protocol; the learn check's tables) or `sample` (DreamerV3 samples).
 eval_policy: mean

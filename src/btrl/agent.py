@@ -47,6 +47,7 @@ class Agent(nn.Module):
         # β of the collection noise's spectrum (btrl.noise); the Collector draws it, since it knows the episodes.
         self.noise_color = float(noise_color)
         self.imagination_starts = None  # the last training_step's posterior states (detached)
+        self.replay_reward = None  # and the rewards replayed with them (B, T)
         if compile:
             self.compile_steps(compile_mode)
 
@@ -81,6 +82,7 @@ class Agent(nn.Module):
         model_loss, metrics, post = self.world_model.loss(batch, diagnostics=diagnostics)
         # Kept for behavior_step: further actor-critic updates imagine again from these starts.
         self.imagination_starts = post.detach()
+        self.replay_reward = batch["reward"]
         behavior_losses, behavior_metrics = self.behavior_step()
         metrics.update(behavior_metrics)
         return {"model": model_loss, **behavior_losses}, metrics
@@ -94,7 +96,8 @@ class Agent(nn.Module):
         """
         if self.imagination_starts is None:
             raise RuntimeError("Agent.behavior_step needs the posterior states of a training_step first")
-        actor_loss, critic_loss, metrics = self.behavior.loss(self.world_model, self.imagination_starts)
+        actor_loss, critic_loss, metrics = self.behavior.loss(self.world_model, self.imagination_starts,
+                                                              self.replay_reward)
         metrics["loss/actor"] = actor_loss.detach()
         metrics["loss/critic"] = critic_loss.detach()
         return {"actor": actor_loss, "critic": critic_loss}, metrics

@@ -203,8 +203,12 @@ class ActorCritic(nn.Module):
             noises.append(action_noise)
         return torch.stack(feats, 0), torch.stack(noises, 0)
 
-    def loss(self, world_model: nn.Module, start: "RSSMState") -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        """Actor and critic losses from rollouts that start at `start` (any leading dims, detached here)."""
+    def loss(self, world_model: nn.Module, start: "RSSMState", replay_reward: Tensor | None = None
+             ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """Actor and critic losses from rollouts that start at `start` (any leading dims, detached here).
+
+        replay_reward: the behaviours' shared signature; Dreamer v1 learns only in imagination and ignores it.
+        """
         start = start.detach().reshape(-1)  # (N, ...) with N = B·T
         with frozen(world_model, self.critic):
             # Actions are reparameterised samples, so the return's gradient reaches the actor through the

@@ -21,9 +21,14 @@ Evaluation plays the actor's mean (Dreamer v1's protocol) unless `eval_policy="s
 Agent.policy mode='eval' and HEAD both sample). `actor_mean_reg` (default 0) is not DreamerV3: SAC's pull of the
 pre-tanh mean towards 0, an option against a mean stuck at the bound.
 
+`replay_value` > 0 adds HEAD's replay-value loss (`repl_loss`, loss scale repval 0.3): the critic also learns
+at the replayed posterior states, towards λ-returns of the *real* rewards that bootstrap from the imagined
+λ-return at each of those states, so its values stay tied to what the environment paid. Unlike HEAD
+(repval_grad: True) the states are detached: the critic's loss does not shape the representation.
+
 Not here: unimix (DreamerV3 mixes 1% uniform into *categorical* distributions, the discrete actions and
-latents; a continuous actor has none, its std floor plays that part), the replay-value loss of HEAD,
-a continuation head (DMC has no terminals: the discount is the constant `gamma` = 1 - 1/333), and
+latents; a continuous actor has none, its std floor plays that part), a continuation head (DMC has no
+terminals: the discount is the constant `gamma` = 1 - 1/333), and
 DreamerV3's optimiser (LaProp, AGC): the Agent's Adam and learning rates are shared with Dreamer v1.
 """
 
@@ -245,7 +250,8 @@ class DreamerV3Behavior(nn.Module):
                  actor_grad: str = "reinforce", actor_mean_reg: float = 0.0, bins: int = 255,
                  slow_critic_rate: float = 0.02, slow_critic_reg: float = 1.0, slow_target: bool = False,
                  return_decay: float = 0.99, return_low: float = 5.0, return_high: float = 95.0,
-                 return_floor: float = 1.0, eval_policy: str = "mean", compile: bool = False):
+                 return_floor: float = 1.0, replay_value: float = 0.0, eval_policy: str = "mean",
+                 compile: bool = False):
         super().__init__()
         if horizon < 1:
             raise ConfigError(f"behavior.horizon must be a positive integer, got {horizon}")
@@ -255,14 +261,15 @@ class DreamerV3Behavior(nn.Module):
             raise ConfigError(f"behavior.eval_policy must be one of {', '.join(EVAL_POLICIES)}, got {eval_policy!r}")
         if actor_grad not in ACTOR_GRADS:
             raise ConfigError(f"behavior.actor_grad must be one of {', '.join(ACTOR_GRADS)}, got {actor_grad!r}")
-        if actor_entropy < 0 or actor_mean_reg < 0 or slow_critic_reg < 0 or not 0 < slow_critic_rate <= 1:
-            raise ConfigError(f"behavior.actor_entropy, actor_mean_reg and slow_critic_reg must be >= 0 and "
-                              f"slow_critic_rate in (0, 1], got {actor_entropy}, {actor_mean_reg}, {slow_critic_reg}, "
-                              f"{slow_critic_rate}")
+        if (actor_entropy < 0 or actor_mean_reg < 0 or slow_critic_reg < 0 or replay_value < 0
+                or not 0 < slow_critic_rate <= 1):
+            raise ConfigError(f"behavior.actor_entropy, actor_mean_reg, slow_critic_reg and replay_value must be "
+                              f">= 0 and slow_critic_rate in (0, 1], got {actor_entropy}, {actor_mean_reg}, "
+                              f"{slow_critic_reg}, {replay_value}, {slow_critic_rate}")
         self.horizon, self.gamma, self.lambda_ = horizon, gamma, lambda_
         self.actor_entropy, self.actor_grad, self.actor_mean_reg = actor_entropy, actor_grad, actor_mean_reg
         self.slow_critic_rate, self.slow_critic_reg, self.slow_target = slow_critic_rate, slow_critic_reg, slow_target
-        self.action_dim, self.eval_policy = action_dim, eval_policy
+        self.action_dim, self.eval_policy, self.replay_value = action_dim, eval_policy, replay_value
         self.actor = BoundedNormalActor(feat_dim, action_dim, actor_units, actor_layers, min_std, max_std)
         self.critic = TwoHotCritic(feat_dim, critic_units, critic_layers, bins)
         # Not an optimizer's parameters (Agent.configure_optimizers takes actor and critic), but in the
@@ -309,12 +316,16 @@ class DreamerV3Behavior(nn.Module):
             feat, action = self.imagine(world_model.rssm, start)
             return feat, action, world_model.reward(feat[1:]).float(), target_critic(feat)
 
-    def loss(self, world_model: nn.Module, start: RSSMState) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+    def loss(self, world_model: nn.Module, start: RSSMState, replay_reward: Tensor | None = None
+             ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """Actor and critic losses from rollouts that start at `start` (any leading dims, detached here).
 
+        replay_reward (B, T): the rewards replayed with posterior states `start` (B, T, ...), reward[t] paid on
+        arriving at t; with `replay_value` > 0 the critic also learns from them (`replay_value_loss`).
         A training step: each call also advances the return normaliser and the slow critic.
         """
-        start = start.detach().reshape(-1)  # (N, ...) with N = B·T
+        replay = start.detach()
+        start = replay.reshape(-1)  # (N, ...) with N = B·T
         feat, action, reward, value = self._rollout(world_model, start)  # (H+1,N,F) (H,N,A) (H,N) (H+1,N)
         discount = torch.full_like(reward, self.gamma)
         returns = lambda_return(reward, value[1:], discount, value[-1], self.lambda_)  # (H, N), for feat[:-1]
@@ -344,10 +355,39 @@ class DreamerV3Behavior(nn.Module):
         # Towards the slow critic's own prediction (2023 critic_slowreg logprob): damps the critic's drift.
         critic_loss = critic_loss + self.slow_critic_reg * self.critic.cross_entropy(logits, slow_value)
         critic_loss = (weight * critic_loss).mean()
-        self._update_slow_critic()
         metrics = self._metrics(start, returns, reward, value, entropy, scale)
+        if self.replay_value > 0:
+            if replay_reward is None:
+                raise ValueError("behavior.replay_value > 0 needs the replayed rewards (replay_reward)")
+            replay_loss, replay_returns = self.replay_value_loss(replay, replay_reward, returns[0].detach())
+            critic_loss = critic_loss + self.replay_value * replay_loss
+            metrics["critic/replay_loss"] = replay_loss.detach()
+            metrics["critic/replay_return"] = replay_returns.mean()
+        self._update_slow_critic()
         metrics["actor/raw_mean_abs"] = raw_mean.detach().abs().mean()
         return actor_loss, critic_loss, metrics
+
+    def replay_value_loss(self, replay: RSSMState, reward: Tensor, imagined: Tensor) -> tuple[Tensor, Tensor]:
+        """The critic's loss at replayed states (B, T, ...) towards λ-returns of the real rewards (B, T).
+
+        imagined (B·T,): the imagined λ-return from each replayed state, the bootstrap of the replayed return
+        G_t = r_{t+1} + γ((1 − λ) G^imag_{t+1} + λ G_{t+1}), G_{T-1} = G^imag_{T-1} (HEAD `repl_loss` and its
+        `lambda_return(..., boot)`, which ignores the critic). Replay windows never cross an episode and DMC
+        never terminates, so every step continues. Returns the loss and the targets (T-1, B).
+        """
+        batch, length = replay.shape
+        if reward.shape != (batch, length) or length < 2:
+            raise ValueError(f"replay_reward must be (B, T) = {(batch, length)} with T >= 2, got {tuple(reward.shape)}")
+        boot = imagined.reshape(batch, length).t()  # (T, B), time-major like the imagination
+        real = reward.detach().float().t()[1:]  # (T-1, B): reward[t] is paid on arriving at t
+        targets = lambda_return(real, boot[1:], torch.full_like(real, self.gamma), boot[-1], self.lambda_)
+        states = replay.feat.transpose(0, 1)[:-1]  # (T-1, B, F): the states each target starts from
+        logits = self.critic.logits(states)
+        with torch.no_grad():
+            slow_value = self.slow_critic(states)
+        loss = self.critic.cross_entropy(logits, targets) + self.slow_critic_reg * self.critic.cross_entropy(
+            logits, slow_value)
+        return loss.mean(), targets
 
     @torch.no_grad()
     def _update_slow_critic(self) -> None:
