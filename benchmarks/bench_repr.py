@@ -191,6 +191,7 @@ def run_one(job: tuple) -> list[dict]:
 
     from btrl.analysis.probes import probe_world_model
     from btrl.envs.backgrounds import get_source
+    from btrl.precision import resolve_precision
     from btrl.replay import EpisodeReplay
 
     label, overrides, task, background, seed, directory, args = job
@@ -210,7 +211,8 @@ def run_one(job: tuple) -> list[dict]:
                                          objective=instantiate(cfg.objective))
     start = time.perf_counter()
     losses = train_world_model(world_model, replay, args.updates, batch, length, cfg.agent.model_lr,
-                               cfg.agent.adam_eps, cfg.agent.grad_clip, cfg.trainer.precision, seed,
+                               cfg.agent.adam_eps, cfg.agent.grad_clip,
+                               resolve_precision(cfg.trainer.precision, torch.device("cpu")), seed,
                                state_supervision)
     train_seconds = time.perf_counter() - start
     backgrounds = None if background == "none" else (get_source(background), "train", "eval", 64, 512)

@@ -86,7 +86,7 @@ def test_bad_values(arg, match):
 
 @pytest.mark.parametrize("node, match", [
     ({"_target_": "btrl.callbacks.Evaluate", "every": 0}, "callbacks.evaluate.every must be a positive integer"),
-    ({"_target_": "btrl.trainer.Trainer", "precision": "16"}, "trainer.precision must be '32' or 'bf16'"),
+    ({"_target_": "btrl.trainer.Trainer", "precision": "16"}, "trainer.precision must be '32', 'bf16' or 'auto'"),
     ({"_target_": "btrl.callbacks.InjectNonFinit"}, "Error locating target 'btrl.callbacks.InjectNonFinit'"),
 ])
 def test_bad_values_found_when_a_part_is_built(node, match):
@@ -192,7 +192,7 @@ def test_cli_a_value_refused_after_hydra_made_the_directory_leaves_none(tmp_path
     """trainer.precision is checked when the Trainer is built, inside the Hydra job: its folder is removed."""
     line = one_error_line(train("experiment=smoke", "trainer.precision=fp16", f"hydra.run.dir={tmp_path / 'run'}",
                                 check=False))
-    assert "trainer.precision must be '32' or 'bf16', got 'fp16'" in line
+    assert "trainer.precision must be '32', 'bf16' or 'auto', got 'fp16'" in line
     assert not (tmp_path / "run").exists()
     # The default layout runs/<date>/<time>_...: neither the run's folder nor an emptied date folder is left.
     cwd = tmp_path / "project"

@@ -1,6 +1,7 @@
 # @package _global_
-# A small model sized for two CPU cores: its 50k env steps take about 30-45 min on one CPU core (the learn check
-# measured 28 and 36 min on cartpole_swingup; its goal of 3x random is not reached yet, see the README).
+# A small model sized for two CPU cores: its 50k env steps take about 30-45 min on one CPU core with AMX (the
+# learn check measured 28 and 36 min on cartpole_swingup, bf16), longer on a CPU without bf16 hardware, which
+# runs float32 (trainer.precision=auto; README, "Precision on a CPU without bf16 hardware").
 defaults:
   - override /model: small
 
@@ -19,7 +20,7 @@ trainer:
   batch_size: 16
   batch_length: 32
   log_every: 50
-  precision: bf16        # autocast: 1.4-1.5x faster small-size updates on this CPU (AMX); see the README
+  precision: auto        # bf16 autocast where the CPU has AMX or AVX512-BF16 (1.4-1.5x faster), else float32 (README)
 callbacks:
   evaluate:
     every: 5000

@@ -9,6 +9,6 @@ batch_size: 50
 batch_length: 50
 behavior_updates: 1    # actor-critic updates per world-model update (the extra ones imagine again from its batch)
 log_every: 100         # updates
-precision: "32"        # or bf16 (autocast)
+precision: "32"        # bf16 (autocast) or auto (bf16 where the hardware computes in it)
 max_nonfinite: 10      # consecutive skipped updates before the run stops
 num_envs: 1            # parallel training envs (worker processes when > 1)

@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from btrl.errors import ConfigError
+from btrl.precision import check_precision, resolve_precision
 
 log = logging.getLogger(__name__)
 
@@ -62,14 +63,14 @@ class Trainer:
                 raise ConfigError(f"trainer.{name} must be a non-negative integer, got {value!r}")
         if not train_ratio > 0:
             raise ConfigError(f"trainer.train_ratio must be positive, got {train_ratio!r}")
-        if precision not in ("32", "bf16"):
-            raise ConfigError(f"trainer.precision must be '32' or 'bf16', got {precision!r}")
+        check_precision(precision)  # before anything else is built; resolved for the device below
         self.steps, self.prefill, self.train_every, self.train_ratio = steps, prefill, train_every, train_ratio
         self.pretrain = pretrain
         self.batch_size, self.batch_length, self.log_every = batch_size, batch_length, log_every
         self.behavior_updates = behavior_updates  # actor-critic updates per world-model update
-        self.precision, self.max_nonfinite, self.num_envs = precision, max_nonfinite, num_envs
+        self.max_nonfinite, self.num_envs = max_nonfinite, num_envs
         self.device = resolve_device(device)
+        self.precision = resolve_precision(precision, self.device)  # "32" or "bf16"
         self.callbacks = list(callbacks)
         self.label = label  # e.g. "job 3: btrl cheetah_run s1" in a multirun: names the progress bar
         # Counters saved in checkpoints.
