@@ -191,6 +191,32 @@ def test_replay_value_targets_are_lambda_returns_of_the_real_rewards_bootstrappe
         behavior.replay_value_loss(replay, reward[:, :-1], imagined)
 
 
+def test_replay_value_bootstraps_from_the_imagined_return_of_each_start_state(monkeypatch):
+    """loss() hands replay_value_loss the λ-return of imagination step 0, i.e. of the replayed state itself."""
+    torch.manual_seed(4)
+    horizon, gamma, lam, b, t = 3, 0.9, 0.8, 2, 4
+    behavior = DreamerV3Behavior(12, 2, horizon=horizon, gamma=gamma, lambda_=lam, critic_units=16,
+                                 critic_layers=2, replay_value=0.3)
+    n = b * t
+    imagined_reward, value = torch.rand(horizon, n), torch.rand(horizon + 1, n) * 3
+    rollout = (torch.randn(horizon + 1, n, 12), torch.randn(horizon, n, 2), imagined_reward, value)
+    monkeypatch.setattr(behavior, "_rollout", lambda world_model, start: rollout)
+    replay = RSSMState(torch.zeros(b, t, 4), torch.ones(b, t, 4), torch.randn(b, t, 4), torch.randn(b, t, 8))
+    replay_reward = torch.rand(b, t)
+    _, _, metrics = behavior.loss(None, replay, replay_reward)
+    r, v = imagined_reward.double().numpy(), value.double().numpy()
+    following = v[horizon]
+    for step in reversed(range(horizon)):
+        following = r[step] + gamma * ((1 - lam) * v[step + 1] + lam * following)
+    boot = following.reshape(b, t)  # the imagined return from each replayed state
+    real = replay_reward.double().numpy()
+    targets, following = [], boot[:, t - 1]
+    for step in reversed(range(t - 1)):
+        following = real[:, step + 1] + gamma * ((1 - lam) * boot[:, step + 1] + lam * following)
+        targets.append(following)
+    assert metrics["critic/replay_return"].item() == pytest.approx(np.mean(targets), rel=1e-5)
+
+
 def test_replay_value_adds_its_weighted_loss_to_the_critic_only():
     losses = {}
     for replay_value in (0.0, 0.5):

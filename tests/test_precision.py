@@ -39,7 +39,7 @@ def test_auto_picks_bf16_only_where_it_is_native():
 
 
 def test_explicit_bf16_without_native_support_warns_but_runs_bf16():
-    with pytest.warns(RuntimeWarning, match="without native bf16.*trainer.precision=auto"):
+    with pytest.warns(RuntimeWarning, match="without AMX or AVX512-BF16.*trainer.precision=auto"):
         assert resolve_precision("bf16", CPU, AVX2) == "bf16"
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -53,10 +53,18 @@ def test_cpu_flags_are_read_from_cpuinfo(tmp_path: Path):
                        "processor\t: 1\nflags\t\t: fpu sse2 avx2 fma\n")
     assert cpu_flags.__wrapped__(cpuinfo) == {"fpu", "sse2", "avx2", "fma"}
     assert cpu_flags.__wrapped__(tmp_path / "missing") == frozenset()
-    # This machine's own answer agrees with its flags.
-    flags = cpu_flags()
-    if flags:
-        assert native_bf16(CPU) == bool({"amx_bf16", "avx512_bf16"} & flags)
+
+
+def test_without_cpuinfo_onednn_answers_and_a_missing_op_means_no(monkeypatch):
+    monkeypatch.setattr(torch.backends.mkldnn, "is_available", lambda: True)
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: True, raising=False)
+    assert native_bf16(CPU, frozenset())
+
+    def missing():
+        raise RuntimeError("no such op")
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", missing, raising=False)
+    assert not native_bf16(CPU, frozenset())
+    assert resolve_precision("auto", CPU, frozenset()) == "32"
 
 
 def test_experiment_cpu_builds_a_trainer_with_this_machines_precision():

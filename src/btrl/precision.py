@@ -48,18 +48,23 @@ def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
 def native_bf16(device: torch.device, flags: frozenset[str] | None = None) -> bool:
     """Whether `device` computes in bf16 natively: CUDA from Ampere on, a CPU with AMX or AVX512-BF16."""
     if device.type == "cuda":
-        return torch.cuda.is_bf16_supported(including_emulation=False)
+        return torch.cuda.get_device_capability(device) >= (8, 0)  # this device's, not the current one's
     if device.type == "cpu":
         flags = cpu_flags() if flags is None else flags
         if flags:
             return any(flag in flags for flag in NATIVE_BF16_CPU_FLAGS)
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())  # no /proc/cpuinfo: ask oneDNN
-    return False
+        try:  # no /proc/cpuinfo (macOS, Windows): ask oneDNN, where torch was built with it
+            return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            return False
+    return False  # e.g. MPS: not measured here, so auto keeps float32
 
 
 def resolve_precision(precision: object, device: torch.device, flags: frozenset[str] | None = None) -> str:
     """"32" or "bf16" for `device`: `auto` is bf16 where it is native; an explicit bf16 without it warns."""
     precision = check_precision(precision)
+    if precision == "32":
+        return precision
     native = native_bf16(device, flags)
     if precision == "auto":
         chosen = "bf16" if native else "32"
@@ -67,7 +72,7 @@ def resolve_precision(precision: object, device: torch.device, flags: frozenset[
                  "native" if native else "no native")
         return chosen
     if precision == "bf16" and not native:
-        warnings.warn(f"trainer.precision=bf16 on a {device.type} without native bf16 (no AMX or AVX512-BF16 on a "
-                      f"CPU): autocast emulates it, 8x slower than float32 on an AVX2 CPU; "
-                      f"trainer.precision=auto picks float32 here", RuntimeWarning, stacklevel=2)
+        what = "a CPU without AMX or AVX512-BF16" if device.type == "cpu" else f"{device} (no native bf16 known)"
+        warnings.warn(f"trainer.precision=bf16 on {what}: autocast may emulate bf16 (8x slower than float32 on an "
+                      f"AVX2 CPU); trainer.precision=auto picks float32 here", RuntimeWarning, stacklevel=2)
     return precision
