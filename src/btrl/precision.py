@@ -71,7 +71,7 @@ def resolve_precision(precision: object, device: torch.device, flags: frozenset[
         log.info("trainer.precision=auto: %s on %s (%s bf16)", chosen, device.type,
                  "native" if native else "no native")
         return chosen
-    if precision == "bf16" and not native:
+    if not native:  # precision is "bf16" here
         what = "a CPU without AMX or AVX512-BF16" if device.type == "cpu" else f"{device} (no native bf16 known)"
         warnings.warn(f"trainer.precision=bf16 on {what}: autocast may emulate bf16 (8x slower than float32 on an "
                       f"AVX2 CPU); trainer.precision=auto picks float32 here", RuntimeWarning, stacklevel=2)

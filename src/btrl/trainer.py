@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from btrl.errors import ConfigError
-from btrl.precision import check_precision, resolve_precision
+from btrl.precision import resolve_precision
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +63,6 @@ class Trainer:
                 raise ConfigError(f"trainer.{name} must be a non-negative integer, got {value!r}")
         if not train_ratio > 0:
             raise ConfigError(f"trainer.train_ratio must be positive, got {train_ratio!r}")
-        check_precision(precision)  # before anything else is built; resolved for the device below
         self.steps, self.prefill, self.train_every, self.train_ratio = steps, prefill, train_every, train_ratio
         self.pretrain = pretrain
         self.batch_size, self.batch_length, self.log_every = batch_size, batch_length, log_every
