@@ -31,11 +31,17 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
 	touch $@
 
+# One pytest worker per core (TEST_JOBS=auto; TEST_JOBS=0 runs them in this process): the end-to-end tests train
+# with one torch thread each, so two cores finish the suite in about half the time. --dist loadfile keeps a
+# file's tests, and so its module fixtures (a trained smoke run, a multirun), on one worker.
+TEST_JOBS ?= auto
+PYTEST := $(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
+
 test:
-	$(PY) -m pytest -q tests
+	$(PYTEST) tests
 
 test-fast:
-	$(PY) -m pytest -q tests -m "not slow"
+	$(PYTEST) tests -m "not slow"
 
 lint:
 	$(PY) -m ruff check src tests benchmarks
