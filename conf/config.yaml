@@ -26,6 +26,7 @@ agent:
   model_lr: 6.0e-4
   actor_lr: 8.0e-5
   critic_lr: 8.0e-5
+  actor_lr_end: null  # a rate: the actor's is annealed linearly from actor_lr to it by the last update
   adam_eps: 1.0e-7  # the Keras default Dreamer used
   grad_clip: 100.0
   expl_noise: 0.3

@@ -22,13 +22,18 @@ class OptimizerSpec:
     optimizer: torch.optim.Optimizer
     params: list[nn.Parameter]
     clip: float
+    # Learning rate at the first and at the last update of the run: the Trainer anneals linearly between the
+    # two (`lr_end` None: constant). PPO's implementations anneal the policy's rate this way.
+    lr: float | None = None
+    lr_end: float | None = None
 
 
 class Agent(nn.Module):
     """World model + actor-critic; `training_step` returns one loss per optimizer."""
 
     def __init__(self, world_model: nn.Module, behavior: ActorCritic, model_lr: float = 6e-4,
-                 actor_lr: float = 8e-5, critic_lr: float = 8e-5, adam_eps: float = 1e-7,
+                 actor_lr: float = 8e-5, critic_lr: float = 8e-5, actor_lr_end: float | None = None,
+                 adam_eps: float = 1e-7,
                  grad_clip: float = 100.0, expl_noise: float = 0.3, noise_color: float = 0.0,
                  compile: bool = False, compile_mode: str | None = None):
         super().__init__()
@@ -36,6 +41,8 @@ class Agent(nn.Module):
                             "agent.critic_lr": critic_lr, "agent.grad_clip": grad_clip}.items():
             if not value > 0:
                 raise ConfigError(f"{name} must be positive, got {value}")
+        if actor_lr_end is not None and not actor_lr_end > 0:
+            raise ConfigError(f"agent.actor_lr_end must be positive or null (a constant rate), got {actor_lr_end}")
         if expl_noise < 0:
             raise ConfigError(f"agent.expl_noise must be >= 0, got {expl_noise}")
         if not 0 <= noise_color <= 2:
@@ -43,6 +50,9 @@ class Agent(nn.Module):
         self.world_model = world_model
         self.behavior = behavior
         self.lrs = {"model": model_lr, "actor": actor_lr, "critic": critic_lr}
+        # The actor's rate annealed linearly to this by the last update (None: constant): a policy-gradient
+        # actor that keeps its fast early rate keeps swinging between good and bad policies late in a run.
+        self.lr_ends = {"actor": None if actor_lr_end is None else float(actor_lr_end)}
         self.adam_eps, self.grad_clip, self.expl_noise = adam_eps, grad_clip, expl_noise
         # β of the collection noise's spectrum (btrl.noise); the Collector draws it, since it knows the episodes.
         self.noise_color = float(noise_color)
@@ -73,7 +83,7 @@ class Agent(nn.Module):
             params = list(module.parameters())
             fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in params)
             optimizer = torch.optim.Adam(params, lr=self.lrs[name], eps=self.adam_eps, fused=fused or None)
-            specs[name] = OptimizerSpec(optimizer, params, self.grad_clip)
+            specs[name] = OptimizerSpec(optimizer, params, self.grad_clip, self.lrs[name], self.lr_ends.get(name))
         return specs
 
     def training_step(self, batch: dict[str, Tensor], diagnostics: bool = False

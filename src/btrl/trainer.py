@@ -130,6 +130,22 @@ class Trainer:
             return False
         return self.env_step % self.train_every < self.frames_per_step or self.update_step == 0
 
+    @property
+    def total_updates(self) -> int:
+        """The updates a whole run makes: what `_train_burst` owes at the last env step."""
+        return math.floor(self.train_ratio * (self.steps - self.prefill + self.train_every)) + self.pretrain
+
+    def _anneal_learning_rates(self) -> None:
+        """Each optimizer with an `lr_end`: linear from `lr` at update 0 to `lr_end` at the run's last update.
+
+        A function of `update_step` alone, so a resumed run continues the same line.
+        """
+        progress = min(1.0, self.update_step / max(1, self.total_updates - 1))
+        for spec in self.optimizers.values():
+            if spec.lr_end is not None:
+                for group in spec.optimizer.param_groups:
+                    group["lr"] = spec.lr + (spec.lr_end - spec.lr) * progress
+
     def _train_burst(self) -> None:
         # Updates owed so far: train_ratio per env step since prefill, plus one burst to start with and
         # `pretrain` more (DreamerV2's pretraining on the prefill data, before the policy collects), so a
@@ -179,6 +195,7 @@ class Trainer:
         critic from the same batch's posterior states. Anything non-finite skips the rest of the update (the
         consecutive-skip count is of updates, not of optimizer steps)."""
         log_now = (self.update_step + 1) % self.log_every == 0
+        self._anneal_learning_rates()
         batch = self._batch_to_device(self.replay.sample(self.batch_size, self.batch_length))
         with self._autocast():
             losses, metrics = self.agent.training_step(batch, diagnostics=log_now)
@@ -241,6 +258,8 @@ class Trainer:
         values = torch.stack([v.detach().float().reshape(()) for v in scalars.values()]).cpu().tolist()
         logged = dict(zip(scalars, values))
         logged.update({"train/updates": self.update_step, "train/skipped_updates": self.skipped_updates})
+        logged.update({f"train/lr_{name}": spec.optimizer.param_groups[0]["lr"]
+                       for name, spec in self.optimizers.items() if spec.lr_end is not None})
         self.loggers.log_scalars(logged, self.env_step)
         for key, image in metrics.items():
             if key.startswith("image/"):
