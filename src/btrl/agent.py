@@ -50,8 +50,8 @@ class Agent(nn.Module):
         self.world_model = world_model
         self.behavior = behavior
         self.lrs = {"model": model_lr, "actor": actor_lr, "critic": critic_lr}
-        # The actor's rate annealed linearly to this by the last update (None: constant): a policy-gradient
-        # actor that keeps its fast early rate keeps swinging between good and bad policies late in a run.
+        # The actor's rate annealed linearly to this by the last update (None: constant), tried against a fast
+        # actor's late swings between good and bad policies; measured, it did not stop them (README, learn check).
         self.lr_ends = {"actor": None if actor_lr_end is None else float(actor_lr_end)}
         self.adam_eps, self.grad_clip, self.expl_noise = adam_eps, grad_clip, expl_noise
         # β of the collection noise's spectrum (btrl.noise); the Collector draws it, since it knows the episodes.
