@@ -130,10 +130,16 @@ class Trainer:
             return False
         return self.env_step % self.train_every < self.frames_per_step or self.update_step == 0
 
+    def _updates_owed(self, env_step: int) -> int:
+        """Updates owed by `env_step`: train_ratio per env step since prefill, plus one burst to start with and
+        `pretrain` more (DreamerV2's pretraining on the prefill data, before the policy collects), so a resumed
+        run owes exactly what it would have."""
+        return math.floor(self.train_ratio * (env_step - self.prefill + self.train_every)) + self.pretrain
+
     @property
     def total_updates(self) -> int:
-        """The updates a whole run makes: what `_train_burst` owes at the last env step."""
-        return math.floor(self.train_ratio * (self.steps - self.prefill + self.train_every)) + self.pretrain
+        """The updates a whole run makes: what is owed at the last env step."""
+        return self._updates_owed(self.steps)
 
     def _anneal_learning_rates(self) -> None:
         """Each optimizer with an `lr_end`: linear from `lr` at update 0 to `lr_end` at the run's last update.
@@ -147,11 +153,7 @@ class Trainer:
                     group["lr"] = spec.lr + (spec.lr_end - spec.lr) * progress
 
     def _train_burst(self) -> None:
-        # Updates owed so far: train_ratio per env step since prefill, plus one burst to start with and
-        # `pretrain` more (DreamerV2's pretraining on the prefill data, before the policy collects), so a
-        # resumed run owes exactly what it would have.
-        owed = math.floor(self.train_ratio * (self.env_step - self.prefill + self.train_every)) + self.pretrain
-        for _ in range(max(0, owed - self.update_step)):
+        for _ in range(max(0, self._updates_owed(self.env_step) - self.update_step)):
             self.update()
             if self.should_stop:
                 return
