@@ -1,4 +1,4 @@
-"""DreamerV3 behaviour: the percentile normaliser, the symlog two-hot critic, gradient isolation, saturation."""
+"""DreamerV3 behaviour: percentile normaliser, two-hot critic (both bin layouts), gradient isolation, saturation."""
 
 from __future__ import annotations
 
@@ -72,25 +72,62 @@ def test_two_hot_clips_values_beyond_the_bins():
     assert target[0, 0] == 1 and target[1, -1] == 1
 
 
-def test_critic_loss_is_cross_entropy_against_the_two_hot_target():
+def _encoded(critic: TwoHotCritic, target: torch.Tensor) -> torch.Tensor:
+    """The two-hot target each layout trains on: of symlog(target) for symlog bins, of target for symexp bins."""
+    return two_hot(symlog(target) if critic.twohot == "symlog" else target, critic.bins)
+
+
+@pytest.mark.parametrize("twohot", ["symlog", "symexp"])
+def test_critic_loss_is_cross_entropy_against_the_two_hot_target(twohot):
     torch.manual_seed(0)
-    critic = TwoHotCritic(6, units=8, layers=1)
+    critic = TwoHotCritic(6, units=8, layers=1, twohot=twohot)
     nn.init.normal_(critic.net[-1].weight)  # away from the all-zero output of a fresh critic
     feat, target = torch.randn(5, 7, 6), torch.randn(5, 7) * 50
-    expected = F.cross_entropy(critic.logits(feat).flatten(0, 1), two_hot(symlog(target), critic.bins).flatten(0, 1),
+    expected = F.cross_entropy(critic.logits(feat).flatten(0, 1), _encoded(critic, target).flatten(0, 1),
                                reduction="none").reshape(5, 7)
     torch.testing.assert_close(critic.loss(feat, target), expected)
 
 
-def test_fresh_critic_predicts_zero():
-    critic = TwoHotCritic(6, units=8, layers=2)
+@pytest.mark.parametrize("bins", [255, 8])
+def test_symexp_bins_are_heads_layout_and_round_trip_in_raw_value(bins):
+    """symexp of an equally spaced half-grid over [-20, 0], mirrored; two-hot of a value has it as its mean."""
+    critic = TwoHotCritic(4, units=8, layers=1, bins=bins, twohot="symexp")
+    b = critic.bins.double()
+    assert len(b) == bins and torch.all(b[1:] >= b[:-1]) and torch.equal(b, -b.flip(0))
+    assert b[-1].item() == pytest.approx(math.expm1(20.0), rel=1e-6)
+    assert (b == 0).sum().item() == (1 if bins % 2 else 2)  # HEAD's odd count has one zero bin, an even one two
+    if bins == 255:  # step 20/127 in symlog: the first bins past 0 at symexp(k · 0.157)
+        assert b[128].item() == pytest.approx(math.expm1(20.0 / 127), rel=1e-5)
+    values = torch.tensor([-3e5, -50.0, -0.3, 0.0, 0.01, 1.0, 15.0, 80.0, 1234.5, 4e6], dtype=torch.float64)
+    target = two_hot(values, b)
+    assert torch.allclose(target.sum(-1), torch.ones(len(values), dtype=b.dtype))
+    torch.testing.assert_close(target @ b, values, rtol=1e-9, atol=1e-9)
+
+
+def test_symexp_critic_predicts_the_mean_of_a_spread_belief_where_symlog_falls_short():
+    """A critic equally sure of returns 10 and 80 predicts 45 with symexp bins and symexp(mean symlog) = 28.8
+    with symlog bins (Jensen's gap, which pulls every uncertain value down)."""
+    for twohot, expected in (("symexp", 45.0), ("symlog", math.expm1((math.log1p(10) + math.log1p(80)) / 2))):
+        critic = TwoHotCritic(3, units=8, layers=1, twohot=twohot)
+        probs = (_encoded(critic, torch.tensor([10.0])) + _encoded(critic, torch.tensor([80.0]))) / 2  # (1, K)
+        with torch.no_grad():  # an output layer that emits exactly log(probs), whatever the input
+            critic.net[-1].weight.zero_()
+            critic.net[-1].bias.copy_(probs[0].clamp(min=1e-30).log())
+        assert critic(torch.randn(2, 3)).tolist() == pytest.approx([expected] * 2, rel=1e-4)
+    assert expected == pytest.approx(28.8, abs=0.05)
+
+
+@pytest.mark.parametrize("twohot", ["symlog", "symexp"])
+def test_fresh_critic_predicts_zero(twohot):
+    critic = TwoHotCritic(6, units=8, layers=2, twohot=twohot)
     assert torch.equal(critic(torch.randn(4, 6)), torch.zeros(4))
 
 
-def test_critic_trained_on_a_target_predicts_it():
+@pytest.mark.parametrize("twohot", ["symlog", "symexp"])
+def test_critic_trained_on_a_target_predicts_it(twohot):
     """The loss is minimised where the prediction is the target's two-hot, so the value is recovered."""
     torch.manual_seed(0)
-    critic = TwoHotCritic(4, units=16, layers=1)
+    critic = TwoHotCritic(4, units=16, layers=1, twohot=twohot)
     opt = torch.optim.Adam(critic.parameters(), lr=1e-2)
     feat = torch.eye(4)
     target = torch.tensor([-300.0, -0.5, 2.0, 120.0])
@@ -123,10 +160,11 @@ def test_actor_step_leaves_world_model_and_critic_unchanged(actor_grad, replay_v
             assert torch.equal(before[name], p.detach()), f"{name} changed in an actor step"
 
 
-@pytest.mark.parametrize("actor_grad,replay_value", [("reinforce", 0.0), ("backprop", 0.0), ("reinforce", 0.3),
-                                                     ("backprop", 0.3)])
-def test_critic_loss_reaches_only_the_critic(actor_grad, replay_value):
-    agent = _tiny_agent(actor_grad=actor_grad, replay_value=replay_value)
+@pytest.mark.parametrize("actor_grad,replay_value,twohot", [("reinforce", 0.0, "symlog"), ("backprop", 0.0, "symlog"),
+                                                             ("reinforce", 0.3, "symlog"), ("backprop", 0.3, "symlog"),
+                                                             ("reinforce", 0.3, "symexp")])
+def test_critic_loss_reaches_only_the_critic(actor_grad, replay_value, twohot):
+    agent = _tiny_agent(actor_grad=actor_grad, replay_value=replay_value, critic_twohot=twohot)
     losses, _ = agent.training_step(_batch())
     losses["critic"].backward()
     for name, p in agent.named_parameters():
@@ -159,7 +197,7 @@ def test_metrics_and_config_refusals():
     for kwargs, match in (({"actor_grad": "pathwise"}, "actor_grad"), ({"min_std": 1.0}, "min_std"),
                           ({"actor_entropy": -1.0}, "actor_entropy"), ({"return_low": 99.0}, "percentiles"),
                           ({"actor_mean_reg": -1.0}, "actor_mean_reg"), ({"eval_policy": "mode"}, "eval_policy"),
-                          ({"replay_value": -0.3}, "replay_value")):
+                          ({"replay_value": -0.3}, "replay_value"), ({"critic_twohot": "raw"}, "critic_twohot")):
         with pytest.raises(ConfigError, match=match):
             DreamerV3Behavior(8, 2, **kwargs)
 
@@ -234,12 +272,13 @@ def test_replay_value_adds_its_weighted_loss_to_the_critic_only():
         agent.behavior.loss(agent.world_model, post)
 
 
-def test_replay_value_teaches_the_critic_what_the_environment_paid():
+@pytest.mark.parametrize("twohot", ["symlog", "symexp"])
+def test_replay_value_teaches_the_critic_what_the_environment_paid(twohot):
     """Trained on the replay loss alone, with a reward of 1 every step and imagination booting at 0, the critic's
     values at the replayed states approach the targets' λ-returns (1 + γλ + ... : the first state the most)."""
     torch.manual_seed(0)
     behavior = DreamerV3Behavior(12, 2, gamma=0.9, lambda_=0.95, critic_units=32, critic_layers=2,
-                                 replay_value=1.0, slow_critic_reg=0.0)
+                                 replay_value=1.0, slow_critic_reg=0.0, critic_twohot=twohot)
     replay = RSSMState(torch.zeros(4, 8, 4), torch.ones(4, 8, 4), torch.randn(4, 8, 4), torch.randn(4, 8, 8))
     optimizer = torch.optim.Adam(behavior.critic.parameters(), lr=3e-3)
     for _ in range(400):

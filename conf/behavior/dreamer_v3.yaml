@@ -15,8 +15,9 @@ max_std: 1.0
 actor_entropy: 3.0e-4  # a fixed weight: returns are normalised, so it means the same on every task
 actor_grad: reinforce  # reinforce (DreamerV3 today) | backprop (the 2023 paper, for continuous actions)
 actor_mean_reg: 0.0    # > 0: pull the pre-tanh mean towards 0 (SAC's regulariser; not DreamerV3), against saturation
-# Critic: two-hot over `bins` symlog bins in [-20, 20], regularised towards its slow EMA copy.
+# Critic: two-hot over `bins` bins (laid out by critic_twohot), regularised towards its slow EMA copy.
 bins: 255
+critic_twohot: symlog  # symlog: 2023's bins (predicts symexp of E[symlog G]) | symexp: HEAD's (predicts E[G])
 slow_critic_rate: 0.02
 slow_critic_reg: 1.0
 slow_target: false     # true: the λ-return bootstraps from the slow critic (DreamerV2's target network)

@@ -11,7 +11,9 @@ What it changes against `actor_critic.py` (Dreamer v1), each piece with its sour
   enter the dynamics scaled into [-1, 1] (2023 RSSM action_clip; HEAD `rssm.py`).
 - The actor's gradient is REINFORCE with the critic as baseline (HEAD, for every action space) or
   backpropagation through the frozen dynamics (2023 `actor_grad_cont: backprop`): `actor_grad`.
-- The critic predicts a 255-bin two-hot distribution over symlog(return) (2023 `jaxutils.DiscDist`), is
+- The critic predicts a 255-bin two-hot distribution over symlog(return) (2023 `jaxutils.DiscDist`) or,
+  with `critic_twohot="symexp"`, over the return itself on symexp-spaced bins (HEAD symexp_twohot, whose
+  prediction is the distribution's mean rather than symexp of its symlog mean; `TwoHotCritic`), is
   regularised towards a slow EMA copy of itself (2023 critic_slowreg logprob, slow_critic_fraction 0.02),
   and the λ-return bootstraps from the fast critic unless `slow_target` (2023 and HEAD both default).
 - MLPs are Linear -> LayerNorm -> SiLU (2023 `norm: layer, act: silu`); the critic's output layer starts at
@@ -204,40 +206,64 @@ class BoundedNormalActor(nn.Module):
         return self.mean_std(feat)[0]
 
 
-class TwoHotCritic(nn.Module):
-    """v(s) as a softmax over `bins` equally spaced bins of symlog(value) in [-20, 20] (2023 DiscDist)."""
+CRITIC_TWOHOTS = ("symlog", "symexp")
 
-    def __init__(self, feat_dim: int, units: int = 400, layers: int = 3, bins: int = 255):
+
+class TwoHotCritic(nn.Module):
+    """v(s) as a softmax over `bins` two-hot bins, laid out one of two ways (`twohot`):
+
+    - "symlog" (2023 `jaxutils.DiscDist`): bins equally spaced in symlog(value) over [-20, 20], the target
+      two-hot encoded in symlog space, the prediction symexp of the expected bin. That is symexp(E[symlog G]),
+      below E[G] whenever the distribution is spread (Jensen): 28.8 for an even bet on returns of 10 and 80.
+    - "symexp" (HEAD `embodied/jax/heads.py` symexp_twohot, `outs.TwoHot`): bins at symexp of an equally
+      spaced half-grid over [-20, 0], mirrored, so they are dense near 0 and sparse far out; the target is
+      two-hot encoded in raw value and the prediction is the expected bin itself, the distribution's mean
+      (45.0 for that bet).
+    """
+
+    def __init__(self, feat_dim: int, units: int = 400, layers: int = 3, bins: int = 255, twohot: str = "symlog"):
         super().__init__()
         if bins < 2:
             raise ConfigError(f"behavior.bins must be at least 2, got {bins}")
+        if twohot not in CRITIC_TWOHOTS:
+            raise ConfigError(f"behavior.critic_twohot must be one of {', '.join(CRITIC_TWOHOTS)}, got {twohot!r}")
+        self.twohot = twohot
         # Zero output layer: uniform probabilities, and a prediction of exactly 0 by symmetry (outscale 0.0).
         self.net = mlp(feat_dim, bins, units, layers, out_scale=0.0)
-        grid = torch.linspace(-20.0, 20.0, bins)
-        # Exactly antisymmetric (linspace's middle bin is 7e-8, not 0), as HEAD builds its bins from one half.
-        self.register_buffer("bins", (grid - grid.flip(0)) / 2)
+        if twohot == "symlog":
+            grid = torch.linspace(-20.0, 20.0, bins)
+            # Exactly antisymmetric (linspace's middle bin is 7e-8, not 0), as HEAD builds its bins from one half.
+            self.register_buffer("bins", (grid - grid.flip(0)) / 2)
+        else:
+            # HEAD's construction: an odd count has one bin at 0, an even count two.
+            half = symexp(torch.linspace(-20.0, 0.0, (bins - 1) // 2 + 1 if bins % 2 else bins // 2))
+            other = -half[:-1].flip(0) if bins % 2 else -half.flip(0)
+            self.register_buffer("bins", torch.cat([half, other]))
 
     def logits(self, feat: Tensor) -> Tensor:
-        """Logits (..., K) over the symlog bins, float32 also under autocast."""
+        """Logits (..., K) over the bins, float32 also under autocast."""
         return self.net(feat).float()
 
     def forward(self, feat: Tensor) -> Tensor:
-        """Value of feat (..., F) -> (...): symexp of the expected bin."""
+        """Value of feat (..., F) -> (...): the expected bin, through symexp for symlog bins."""
         probs = self.logits(feat).softmax(-1)
         # Summed from the middle outwards, so uniform probabilities over symmetric bins give exactly 0
         # (a plain left-to-right sum leaves ~1e-7; HEAD outs.TwoHot.pred).
         half, odd = divmod(len(self.bins), 2)
         inner = probs[..., :half] * self.bins[:half]
         outer = probs[..., half + odd:] * self.bins[half + odd:]
-        return symexp((inner.flip(-1) + outer).sum(-1))  # the middle bin (odd K) is 0
+        expected = (inner.flip(-1) + outer).sum(-1)  # the middle bin (odd K) is 0
+        return symexp(expected) if self.twohot == "symlog" else expected
 
     def loss(self, feat: Tensor, target: Tensor) -> Tensor:
-        """Cross-entropy (...,) of the prediction at feat against two_hot(symlog(target))."""
+        """Cross-entropy (...,) of the prediction at feat against the two-hot target."""
         return self.cross_entropy(self.logits(feat), target)
 
     def cross_entropy(self, logits: Tensor, target: Tensor) -> Tensor:
-        """Cross-entropy (...,) of `logits` (..., K) against two_hot(symlog(target)) (target detached)."""
-        target = two_hot(symlog(target.detach().float()), self.bins)
+        """Cross-entropy (...,) of `logits` (..., K) against the two-hot encoding of target (detached): of
+        symlog(target) for symlog bins, of target itself for symexp bins."""
+        target = target.detach().float()
+        target = two_hot(symlog(target) if self.twohot == "symlog" else target, self.bins)
         return -(target * logits.log_softmax(-1)).sum(-1)
 
 
@@ -248,7 +274,8 @@ class DreamerV3Behavior(nn.Module):
                  lambda_: float = 0.95, actor_units: int = 400, actor_layers: int = 4, critic_units: int = 400,
                  critic_layers: int = 3, min_std: float = 0.1, max_std: float = 1.0, actor_entropy: float = 3e-4,
                  actor_grad: str = "reinforce", actor_mean_reg: float = 0.0, bins: int = 255,
-                 slow_critic_rate: float = 0.02, slow_critic_reg: float = 1.0, slow_target: bool = False,
+                 critic_twohot: str = "symlog", slow_critic_rate: float = 0.02, slow_critic_reg: float = 1.0,
+                 slow_target: bool = False,
                  return_decay: float = 0.99, return_low: float = 5.0, return_high: float = 95.0,
                  return_floor: float = 1.0, replay_value: float = 0.0, eval_policy: str = "mean",
                  compile: bool = False):
@@ -271,7 +298,7 @@ class DreamerV3Behavior(nn.Module):
         self.slow_critic_rate, self.slow_critic_reg, self.slow_target = slow_critic_rate, slow_critic_reg, slow_target
         self.action_dim, self.eval_policy, self.replay_value = action_dim, eval_policy, replay_value
         self.actor = BoundedNormalActor(feat_dim, action_dim, actor_units, actor_layers, min_std, max_std)
-        self.critic = TwoHotCritic(feat_dim, critic_units, critic_layers, bins)
+        self.critic = TwoHotCritic(feat_dim, critic_units, critic_layers, bins, critic_twohot)
         # Not an optimizer's parameters (Agent.configure_optimizers takes actor and critic), but in the
         # state_dict, so a resumed run continues with the same slow critic.
         self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
