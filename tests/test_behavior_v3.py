@@ -117,6 +117,22 @@ def test_symexp_critic_predicts_the_mean_of_a_spread_belief_where_symlog_falls_s
     assert expected == pytest.approx(28.8, abs=0.05)
 
 
+@pytest.mark.parametrize("twohot,expected", [("symexp", 45.0), ("symlog", 28.8)])
+def test_a_critic_trained_on_noisy_returns_learns_their_mean_only_with_symexp_bins(twohot, expected):
+    """Targets drawn 10 or 80 with equal odds from one state: the trained symexp critic predicts their mean, the
+    symlog one symexp(E[symlog G]), 36% below it."""
+    torch.manual_seed(0)
+    critic = TwoHotCritic(2, units=16, layers=1, twohot=twohot)
+    opt = torch.optim.Adam(critic.parameters(), lr=1e-2)
+    feat = torch.ones(256, 2)
+    for _ in range(300):
+        target = torch.where(torch.rand(256) < 0.5, 10.0, 80.0)
+        opt.zero_grad()
+        critic.loss(feat, target).mean().backward()
+        opt.step()
+    assert critic(feat[:1]).item() == pytest.approx(expected, rel=0.05)
+
+
 @pytest.mark.parametrize("twohot", ["symlog", "symexp"])
 def test_fresh_critic_predicts_zero(twohot):
     critic = TwoHotCritic(6, units=8, layers=2, twohot=twohot)
