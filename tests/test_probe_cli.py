@@ -78,7 +78,7 @@ def test_collector_episodes_carry_state_video_and_frame(tmp_path):
 
 @pytest.fixture(scope="module")
 def cartpole_run(tmp_path_factory):
-    """A smoke run on cartpole (CVRL), shared by `btrl-probe` and the swing-up probe."""
+    """A smoke run on cartpole (CVRL), shared by `btrl-probe`, the swing-up probe and the critic probe."""
     run_dir = tmp_path_factory.mktemp("probe") / "run"
     train("experiment=smoke", "objective=cvrl", "task=cartpole_swingup", f"hydra.run.dir={run_dir}")
     return run_dir
@@ -171,3 +171,25 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
         (b, t, "actions@3") for b in ("none", "builtin") for t in ("state", "reward")}
     assert all(np.isfinite(r["r2_mean"]) for r in controls)
     assert not out.with_suffix(".partial.jsonl").exists()  # merged into the report
+
+
+def test_critic_probe_on_the_smoke_run(cartpole_run, tmp_path):
+    """benchmarks/critic_probe.py on a real checkpoint and real episodes: finite readings, longer real sums larger
+    (rewards are >= 0), the behaviour's own horizon kept, bad arguments refused (helpers: test_critic_probe.py)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import critic_probe
+
+    out = tmp_path / "critic.json"
+    report = critic_probe.main([str(cartpole_run), "--episodes", "1", "--horizons", "3", "8", "--tail", "20",
+                                "--every", "5", "--samples", "2", "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(report))
+    (r,) = report["results"]
+    assert r["starts"] == len(range(0, 51 - 20, 5))  # 50 agent steps + the reset: starts 0, 5, ..., 30
+    keys = ("return", "real_return", "critic", "lambda_target", "imagined@3", "real@3", "imagined_bootstrapped@8",
+            "real@8")
+    assert all(np.isfinite(r[k]) for k in keys) and "critic_distribution_mean" not in r  # dreamer_v1's critic
+    assert 0 <= r["real@3"] <= r["real@8"] <= r["real_return"] + 1e-9
+    assert report["behavior_horizon"] == 5  # experiment=smoke's
+    for bad in (["--tail", "5", "--horizons", "8"], ["--samples", "0"], ["--tail", "60"]):
+        with pytest.raises(SystemExit):
+            critic_probe.main([str(cartpole_run), "--episodes", "1", *bad])
