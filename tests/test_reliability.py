@@ -114,10 +114,12 @@ def test_sigterm_stops_with_a_final_checkpoint_and_the_printed_command_continues
 
 
 @pytest.mark.slow
-def test_a_stop_signal_during_an_evaluation_stops_within_seconds(tmp_path):
-    """The evaluation at step 200 would take minutes (400 episodes); Ctrl-C abandons it and skips the final one."""
+def test_a_stop_signal_during_an_evaluation_stops_within_seconds_and_the_resumed_run_does_it(tmp_path):
+    """The evaluation at step 200 would take minutes (400 episodes); Ctrl-C abandons it, the probe after it and
+    the final one. Resumed, the run first plays the evaluation and the probe it owes at step 200, once each."""
     run_dir = tmp_path / "run"
-    proc = start("trainer.steps=600", "callbacks.evaluate.every=200", "callbacks.evaluate.episodes=400",
+    probe = "callbacks.probe={_target_:btrl.probe.Probe,every:200,episodes:1,train_episodes:2}"
+    proc = start("trainer.steps=600", "callbacks.evaluate.every=200", "callbacks.evaluate.episodes=400", probe,
                  f"hydra.run.dir={run_dir}")
     try:
         wait_for(lambda: len(episode_files(run_dir)) >= 2, proc)  # step 200: its evaluation starts now
@@ -130,9 +132,18 @@ def test_a_stop_signal_during_an_evaluation_stops_within_seconds(tmp_path):
         proc.kill()
     assert proc.returncode == 0, err[-3000:]
     assert took < 15, took
-    assert counters(run_dir)["env_step"] == 200  # the checkpoint of the stop
+    saved = counters(run_dir)
+    assert saved["env_step"] == 200  # the checkpoint of the stop
+    assert saved["owed"] == ["evaluate", "probe"]  # the probe came after the step's checkpoint: saved again
     assert not [m for m in read_metrics(run_dir) if "eval/return" in m]  # no partial or final evaluation row
     assert "evaluation abandoned by the stop signal" in (run_dir / "train.log").read_text()
+
+    train("experiment=smoke", f"resume={run_dir}", "trainer.steps=200", "callbacks.evaluate.episodes=1")
+    metrics = read_metrics(run_dir)
+    assert [m["step"] for m in metrics if "eval/return" in m] == [200]
+    assert [m["step"] for m in metrics if "probe/state/r2" in m] == [200]
+    assert counters(run_dir)["owed"] == [] and counters(run_dir)["env_step"] == 200
+    assert "the evaluation a stop signal cut off, again" in (run_dir / "train.log").read_text()
 
 
 def test_signal_handlers_stay_installed_through_the_final_checkpoint(tmp_path):

@@ -54,16 +54,32 @@ class Evaluate:
         for policy in self.extra_policies:  # before the first update, not at the first evaluation
             check_evaluation_policy(trainer.agent.behavior, policy, "callbacks.evaluate.extra_policies")
 
-    def _run(self, trainer: Any) -> None:
-        # The first episode's frames are kept (a few MB) for LogVideo to show.
-        if trainer.evaluate(self.episodes, record=True):
-            for policy in self.extra_policies:
-                trainer.evaluate(self.episodes, policy=policy)
+    @staticmethod
+    def owed_key(policy: str | None) -> str:
+        """The name under which `trainer.owed` keeps an evaluation a stop signal cut off."""
+        return "evaluate" if policy is None else f"evaluate:{policy}"
+
+    def _run(self, trainer: Any, policies: Sequence[str | None] | None = None) -> None:
+        """Play the run's evaluation policy (None), then the extra ones; the first episode's frames are kept
+        (a few MB) for LogVideo to show. One cut off by a stop signal is owed, with those after it."""
+        policies = [None, *self.extra_policies] if policies is None else list(policies)
+        for i, policy in enumerate(policies):
+            if trainer.evaluate(self.episodes, record=policy is None, policy=policy):
+                trainer.owed.discard(self.owed_key(policy))
+            else:  # abandoned: nothing was logged
+                trainer.owed.update(self.owed_key(p) for p in policies[i:])
+                break
         self.last_step = trainer.env_step
 
     def on_env_step(self, trainer: Any) -> None:
         if crossed(trainer, self.every) and trainer.env_step >= trainer.prefill:
             self._run(trainer)
+
+    def on_resume(self, trainer: Any) -> None:
+        owed = [p for p in [None, *self.extra_policies] if self.owed_key(p) in trainer.owed]
+        if owed:
+            log.info(f"env step {trainer.env_step}: the evaluation a stop signal cut off, again")
+            self._run(trainer, owed)
 
     def on_fit_end(self, trainer: Any) -> None:
         # Not after a stop signal: a full evaluation took 25 s to minutes, and its row fell off the grid.
@@ -106,8 +122,9 @@ class Checkpoint:
             self.save(trainer)
 
     def on_fit_end(self, trainer: Any) -> None:
-        # After a numerical fault the last good checkpoint must survive untouched.
-        if not trainer.crashed and self.last_step != trainer.env_step:
+        # After a numerical fault the last good checkpoint must survive untouched. A stop that cut off work
+        # after this step's checkpoint (a probe after it) saves again, so that the resumed run owes it.
+        if not trainer.crashed and (self.last_step != trainer.env_step or trainer.owed):
             self.save(trainer)
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -18,6 +19,8 @@ import numpy as np
 import torch
 
 from btrl.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 POLICIES = ("actor", "random", "held")
 HORIZONS = (1, 15)
@@ -207,7 +210,16 @@ class Probe:
     def on_env_step(self, trainer: Any) -> None:
         from btrl.callbacks import crossed
 
-        if crossed(trainer, self.every) and trainer.update_step > 0 and not trainer.should_stop:
+        if crossed(trainer, self.every) and trainer.update_step > 0:
+            if trainer.should_stop:  # the signal came before it: the resumed run probes this step
+                trainer.owed.add("probe")
+            else:
+                self.run(trainer)
+
+    def on_resume(self, trainer: Any) -> None:
+        if "probe" in trainer.owed:
+            trainer.owed.discard("probe")  # run() owes it again if a signal cuts it off once more
+            log.info(f"env step {trainer.env_step}: the probe a stop signal cut off, again")
             self.run(trainer)
 
     def run(self, trainer: Any) -> dict[str, float]:
@@ -221,7 +233,8 @@ class Probe:
         test = collect_episodes(trainer.eval_env, self.episodes, "actor", seed=trainer.env_step,
                                 agent=trainer.agent, device=trainer.device,
                                 should_stop=lambda: trainer.should_stop)
-        if len(test) < self.episodes:  # stopped by a signal: no probe
+        if len(test) < self.episodes:  # stopped by a signal: no probe now, owed to the resumed run
+            trainer.owed.add("probe")
             return {}
         env = trainer.eval_env
         backgrounds = None

@@ -78,6 +78,9 @@ class Trainer:
         self.episodes = 0
         self.skipped_updates = 0
         self.nonfinite_streak = 0
+        # Step-scheduled work a stop signal cut off at env_step ('evaluate', 'probe', ...): saved with the
+        # checkpoint, so the resumed run does it first (on_resume) and its row is not missing from the curves.
+        self.owed: set[str] = set()
         # Run-time state that callbacks read.
         self.should_stop = False
         self.crashed = False
@@ -112,6 +115,10 @@ class Trainer:
         # The handlers stay installed through on_fit_end, so a second signal stops at once wherever it comes.
         with self.stop_on_signals():
             try:
+                if checkpoint is not None:
+                    self._call("on_resume")
+                    if not self.should_stop:  # what no callback took up (one since dropped) is not owed on
+                        self.owed.clear()
                 while self.env_step < self.steps and not self.should_stop:
                     self._collect_step(random_action=self.env_step < self.prefill)
                     if self._updates_due_now():
@@ -309,7 +316,7 @@ class Trainer:
             "agent": self.agent.state_dict(),
             "optimizers": {k: s.optimizer.state_dict() for k, s in self.optimizers.items()},
             "counters": {"env_step": self.env_step, "update_step": self.update_step, "episodes": self.episodes,
-                         "skipped_updates": self.skipped_updates},
+                         "skipped_updates": self.skipped_updates, "owed": sorted(self.owed)},
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
                     "torch": torch.get_rng_state(), "action": self.collector.rng.bit_generator.state,
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
@@ -324,6 +331,7 @@ class Trainer:
         counters = state["counters"]
         self.env_step, self.update_step = counters["env_step"], counters["update_step"]
         self.episodes, self.skipped_updates = counters["episodes"], counters["skipped_updates"]
+        self.owed = set(counters.get("owed", ()))  # checkpoints before it owe nothing
         rng = state["rng"]
         random.setstate(rng["python"])
         np.random.set_state(rng["numpy"])
