@@ -77,7 +77,7 @@ def test_experiment_composes_and_validates(experiment):
 
 
 # Experiments that choose their behaviour learner (and set its options); every other one leaves Dreamer v1's.
-BEHAVIOR_EXPERIMENTS = {"cpu_v3": "btrl.behavior.DreamerV3Behavior"}
+BEHAVIOR_EXPERIMENTS = {"cpu_v3": "btrl.behavior.DreamerV3Behavior", "cpu_v3_best": "btrl.behavior.DreamerV3Behavior"}
 
 
 @pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if e not in BEHAVIOR_EXPERIMENTS])
@@ -103,6 +103,20 @@ def test_cpu_v3_is_cpu_with_the_dreamer_v3_settings_it_names():
     # Its behaviour settings do not fit Dreamer v1's learner: one line, before anything is built.
     with pytest.raises(ConfigError, match=r"behavior\.actor_mean_reg is not a setting of btrl\.behavior\.ActorCritic"):
         validate(compose_cfg("experiment=cpu_v3", "behavior=dreamer_v1"))
+
+
+def test_cpu_v3_best_is_cpu_v3_with_the_overrides_of_its_learn_check_row():
+    cfg = compose_cfg("experiment=cpu_v3_best")
+    validate(cfg)
+    by_hand = compose_cfg("experiment=cpu_v3", "behavior.replay_value=0.3", "model.kl_balance=dreamerv3",
+                          "model.free_nats=1.0", "model.free_nats_mode=step", "agent.noise_color=1",
+                          "trainer.train_ratio=0.1", "trainer.batch_size=8")
+    assert OmegaConf.to_container(cfg) == OmegaConf.to_container(by_hand)
+    assert cfg != compose_cfg("experiment=cpu_v3")
+    # The same frames replayed per env step as experiment=cpu: twice the updates on half the batch.
+    cpu = compose_cfg("experiment=cpu").trainer
+    assert cfg.trainer.train_ratio * cfg.trainer.batch_size == cpu.train_ratio * cpu.batch_size
+    assert cfg.trainer.batch_length == cpu.batch_length
 
 
 def test_a_setting_its_target_does_not_take_is_refused_for_any_part():
