@@ -287,11 +287,12 @@ def group_summary(rows: pd.DataFrame, random_mean: float, n_boot: int = 2000) ->
             stats[metric] = {"return": point, "ci95": [low, high],
                              "ratio_to_random": point / random_mean, "ratio_ci95": [low / random_mean,
                                                                                    high / random_mean]}
-        evals = np.concatenate([np.asarray(e, float) for e in group["evals"]])
+        # From the per-seed shares (unrounded returns), not the rounded `evals`: 77.04 is off the plateau in both.
+        counts = group["evals"].map(len).to_numpy(float)
         groups.append({"objective": objective, "behavior": behavior, "background": background,
                        "seeds": group["seed"].tolist(), "finals": finals.round(2).tolist(), **stats,
                        "seeds_passed": int(group["passed"].sum()),
-                       "plateau_share": float(((evals >= PLATEAU[0]) & (evals <= PLATEAU[1])).mean()),
+                       "plateau_share": float((group["plateau_share"].to_numpy(float) * counts).sum() / counts.sum()),
                        "seeds_ending_on_plateau": int(group["last_evals_on_plateau"].sum()),
                        "replay_upright": _mean_lists(group["replay_upright"])})
     return groups

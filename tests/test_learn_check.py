@@ -35,7 +35,7 @@ def test_per_seed_finals_mean_iqm_and_plateau_share(tmp_path):
     from btrl.analysis import iqm, stratified_bootstrap_ci
 
     runs = _runs(tmp_path)
-    curves = {0: [20, 150, 180, 190], 1: [15, 74, 75, 76], 2: [30, 72, 200, 160]}
+    curves = {0: [77.04, 150, 180, 190], 1: [15, 74, 75, 76], 2: [30, 72, 200, 160]}  # 77.04: off the plateau
     evals = pd.DataFrame([{"run": str(r.dir), "step": 5000 * (i + 1), "return": v}
                           for r in runs for i, v in enumerate(curves[r.seed])])
     rows = learn_check.run_rows(evals, runs, random_mean=50.0)
