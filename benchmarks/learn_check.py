@@ -287,12 +287,12 @@ def group_summary(rows: pd.DataFrame, random_mean: float, n_boot: int = 2000) ->
             stats[metric] = {"return": point, "ci95": [low, high],
                              "ratio_to_random": point / random_mean, "ratio_ci95": [low / random_mean,
                                                                                    high / random_mean]}
-        # From the per-seed shares (unrounded returns), not the rounded `evals`: 77.04 is off the plateau in both.
-        counts = group["evals"].map(len).to_numpy(float)
         groups.append({"objective": objective, "behavior": behavior, "background": background,
                        "seeds": group["seed"].tolist(), "finals": finals.round(2).tolist(), **stats,
                        "seeds_passed": int(group["passed"].sum()),
-                       "plateau_share": float((group["plateau_share"].to_numpy(float) * counts).sum() / counts.sum()),
+                       # The per-seed shares (of unrounded returns) weighted by their evaluations, not the rounded
+                       # `evals`: 77.04 is off the plateau in both.
+                       "plateau_share": float(np.average(group["plateau_share"], weights=group["evals"].map(len))),
                        "seeds_ending_on_plateau": int(group["last_evals_on_plateau"].sum()),
                        "replay_upright": _mean_lists(group["replay_upright"])})
     return groups
