@@ -1,4 +1,4 @@
-"""`make bench`: update, env and smoke-run timings in one run, written to results.json.
+"""`make bench`: update, env and smoke-run timings in one run, merged into results/speed.json.
 
 (a) btrl's full update (world model + actor + critic: forward, one backward, clipping, Adam) for each objective,
 (b) the plain update of benchmarks/plain_update.py with the Dreamer objective, the baseline of every update/*
@@ -36,6 +36,7 @@ from omegaconf import OmegaConf  # noqa: E402
 
 import plain_update  # noqa: E402
 from btrl.agent import Agent  # noqa: E402
+from btrl.precision import native_bf16  # noqa: E402
 
 # The fast path as recommended: bf16 autocast where the CPU or GPU has bf16 matmuls, compiled steps.
 DEFAULT_VARIANTS = ("plain", "dreamer", "cvrl", "btrl", "dreamer:bf16", "cvrl:bf16", "btrl:bf16")
@@ -76,13 +77,28 @@ def _variant_update(variant: str, args: argparse.Namespace, data: dict) -> tuple
     return timed, time.perf_counter() - start
 
 
+def native_variants(variants: list[str], device: str, emulated: bool = False) -> list[str]:
+    """The variants `device` runs natively: a bf16 one is skipped, with one printed line, where btrl.precision
+    says bf16 is emulated (an AVX2 CPU took 107-153 s per such update, and `make bench` past 20 minutes)."""
+    if emulated or native_bf16(torch.device(device)):
+        return list(variants)
+    kept = []
+    for variant in variants:
+        if "bf16" in variant.split(":"):
+            print(f"skipped {variant}: {device} has no native bf16 (btrl.precision.native_bf16), so it would time "
+                  "emulated bf16; --emulated runs it anyway", flush=True)
+        else:
+            kept.append(variant)
+    return kept
+
+
 def update_rows(args: argparse.Namespace, prefix: str = "update/", suffix: str = "") -> list[dict]:
     """Rows <prefix><variant><suffix> in s/update, ratios to <prefix>plain<suffix>."""
     torch.set_num_threads(args.threads)
     data = {k: v.to(args.device) for k, v in fake_batch(args.batch, args.length, args.image,
                                                         args.action_dim).items()}
     updates, first_call = {}, {}
-    for variant in args.variants:
+    for variant in native_variants(args.variants, args.device, args.emulated):
         updates[variant], first_call[variant] = _variant_update(variant, args, data)
         print(f"  built {variant}: first call {first_call[variant]:.1f} s", file=sys.stderr, flush=True)
     for _ in range(args.warmup - 1):
@@ -185,7 +201,7 @@ def smoke_rows(device: str, steps: int | None = None) -> list[dict]:
 def run_cpu_rows(args: argparse.Namespace) -> list[dict]:
     """run/cpu_10k/<phase>: seconds of a real experiment=cpu run of 10k env steps (cartpole), per phase.
 
-    One torch thread (as the learn check runs it). The split is what issue 15 measured by hand: wall =
+    One torch thread (as the learn check runs it). The split is the one first measured by hand: wall =
     collect (env + policy) + update (incl. its logging) + evaluate (incl. its video frames) + other.
     """
     steps = 1000 if args.quick else 10_000
@@ -252,7 +268,7 @@ def timed_run(overrides: list[str]) -> tuple[dict[str, float], int]:
 
 
 def _print_summary(rows: list[dict]) -> None:
-    """Ratios with their spread, and the goals of issue 6."""
+    """Ratios with their spread, and the speed goals."""
     for r in rows:
         if r["name"].startswith("update/") and r["ratio"] is not None:
             print(f"{r['name']:28s} ratio to plain: median {r['ratio']:.3f} "
@@ -276,7 +292,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--tasks", nargs="+", default=["cheetah_run"])
     parser.add_argument("--env-steps", type=int, default=50)
-    parser.add_argument("--no-save", action="store_true", help="print only; leave results.json alone")
+    parser.add_argument("--no-save", action="store_true", help="print only; leave results/speed.json alone")
+    parser.add_argument("--emulated", action="store_true",
+                        help="also time bf16 variants where bf16 is emulated (skipped by default: minutes each)")
     args = parser.parse_args(argv)
     args.size, args.batch, args.length, args.image, args.action_dim, args.behavior = (
         "dreamer_v1", 50, 50, 64, 6, None)

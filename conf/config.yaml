@@ -35,12 +35,42 @@ agent:
   noise_color: 0.0
   # torch.compile the RSSM filter step and the imagination step (seconds to compile, eager if it fails).
   compile: false
-  compile_mode: null  # on CUDA, reduce-overhead adds CUDA graphs
+  compile_mode: null  # torch.compile's mode; only the default (null) is tested
 
 replay:
   capacity_frames: 1000000
 
 hydra:
+  help:  # `btrl-train --help`: what it does first, then Hydra's groups and the composed config
+    app_name: btrl-train
+    header: |
+      btrl-train: train a Dreamer-style agent on a DeepMind Control task from pixels. A world model with a
+      representation objective (BTRL's Barlow Twins by default; objective=dreamer, cvrl, ...) learns from
+      replayed episodes; an actor-critic learns in its imagination. Every part is a config group below.
+
+      Examples:
+        btrl-train experiment=smoke                        # seconds on a CPU: checks the install
+        btrl-train experiment=cpu task=cartpole_swingup    # a small model sized for one CPU core
+        btrl-train objective=dreamer task=walker_run seed=1
+        btrl-train resume=<run directory>                  # continue a stopped run where it stopped
+
+      A run writes runs/<date>/<time>_<objective>_<task>_s<seed>/: train.log, run.json, metrics.jsonl, tb/
+      (TensorBoard), checkpoints/, videos/. Bad input stops before training with one `btrl: error:` line.
+    footer: |
+      Hydra's own options: btrl-train --hydra-help
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Choose one option of a group with group=option (e.g. objective=dreamer)
+
+      $APP_CONFIG_GROUPS
+
+      == Config ==
+      Override any key with key=value (e.g. trainer.steps=100000)
+
+      $CONFIG
+
+      ${hydra.help.footer}
   job:
     chdir: false
   output_subdir: ${btrl_output_subdir:${resume}}

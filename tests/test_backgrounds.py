@@ -153,3 +153,46 @@ def test_cache_shares_frames_and_respects_the_bound(tmp_path):
     gray = bg.load_frames(source, video, "train", 8, True, cache_mb=512)
     assert gray.shape == (10, 8, 8, 1)
     assert bg.frames_per_video(1000, 64, 3, 512) == 512 * 2 ** 20 // (1000 * 64 * 64 * 3)
+
+
+def test_a_parent_folder_skips_runs_hidden_folders_and_virtual_environments(tmp_path, capfd):
+    # As `background.source=<project folder>`: only clips/ is footage.
+    (tmp_path / "clips" / "deeper").mkdir(parents=True)
+    write_video(tmp_path / "clips" / "a.mp4", [RED] * 4)
+    write_video(tmp_path / "clips" / "b.mp4", [GREEN] * 4)
+    write_video(tmp_path / "clips" / "deeper" / "c.mp4", [BLUE] * 4)
+    agents_own = {"runs/r1": ".hydra", "runs/r2": "checkpoints", ".venv": None, "env/lib/site-packages": None,
+                  ".cache": None, "py": None}
+    for folder, marker in agents_own.items():
+        (tmp_path / folder / "eval").mkdir(parents=True)
+        write_video(tmp_path / folder / "eval" / "step1.mp4", [GRAY] * 4)
+        if marker:
+            (tmp_path / folder / marker).mkdir()
+    (tmp_path / "runs" / "r2" / "metrics.jsonl").write_text("{}\n")
+    (tmp_path / ".venv" / "pyvenv.cfg").write_text("home = /usr\n")
+    (tmp_path / "py" / "pyvenv.cfg").write_text("home = /usr\n")  # a venv by its marker, whatever its name
+    capfd.readouterr()
+    source = bg.VideoFiles(tmp_path)
+    assert source.ids == ["clips/a.mp4", "clips/b.mp4", "clips/deeper/c.mp4"]
+    note = capfd.readouterr().err.strip()
+    assert note.count("\n") == 0 and note.startswith(f"btrl: background {tmp_path}: 3 video files (")
+    n_train, n_eval = (sum(source.split_of[i] == s for i in source.ids) for s in ("train", "eval"))
+    assert f"({n_train} train, {n_eval} eval) from clips (3)" in note
+    assert "not searched: " in note
+    for skipped in ("2 run directories (runs/r1, runs/r2)", "2 hidden folders (.cache, .venv)",
+                    "2 virtual environments (env/lib/site-packages, py)"):
+        assert skipped in note, note
+    assert bg._video_files(tmp_path) == [tmp_path / "clips" / n for n in ("a.mp4", "b.mp4", "deeper/c.mp4")]
+
+
+def test_probing_a_corrupt_video_prints_nothing_on_the_stderr_descriptor(tmp_path, capfd):
+    write_video(tmp_path / "good.mp4", [RED] * 6)
+    data = (tmp_path / "good.mp4").read_bytes()
+    (tmp_path / "cut.mp4").write_bytes(data[:len(data) // 2])  # mp4v keeps its moov atom at the end: cut off
+    capfd.readouterr()
+    assert bg._probe_video(tmp_path / "cut.mp4") == "no decoder opens it"
+    assert capfd.readouterr().err == ""  # not FFmpeg's "moov atom not found"
+    import sys
+
+    print("after", file=sys.stderr)  # and the descriptor works again
+    assert capfd.readouterr().err == "after\n"

@@ -223,7 +223,8 @@ def test_cli_full_error_shows_the_traceback(tmp_path):
 
 
 def test_docs_table_lists_every_case():
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "reliability.md").read_text()
     for needle in ("objective=btrll", "trainer.stepz", "env.size=0", "objective.lambd=-0.1", "batch_length",
-                   "background.source", "resume=", "disk space", "HYDRA_FULL_ERROR", "did you mean"):
+                   "background.source", "resume=", "disk space", "HYDRA_FULL_ERROR", "did you mean",
+                   "is not more than trainer.prefill"):
         assert needle in text, needle

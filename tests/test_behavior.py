@@ -168,3 +168,37 @@ def test_mode_saturated_metric_counts_states_whose_eval_action_is_at_the_bound()
             last.bias[:2] = bias  # mean = 5·tanh(bias/5): 3.8 gives actions of 0.999, 0 gives 0
         _, metrics = agent.training_step(_batch())
         assert metrics["actor/mode_saturated"].item() == expected
+
+
+@pytest.mark.parametrize("behavior", ["dreamer_v1", "dreamer_v3"])
+def test_returns_discount_and_weights_stay_float32_under_bf16_autocast(behavior, monkeypatch):
+    """Under bf16 autocast γ = 0.99 used to become bf16's 0.98828125 and the λ-returns were bf16."""
+    import btrl.behavior.actor_critic as v1_module
+    import btrl.behavior.dreamer_v3 as v3_module
+
+    module = v1_module if behavior == "dreamer_v1" else v3_module
+    seen = []
+
+    def recording_lambda_return(reward, value, discount, bootstrap, lambda_):
+        returns = lambda_return(reward, value, discount, bootstrap, lambda_)
+        seen.append((discount, returns))
+        return returns
+
+    monkeypatch.setattr(module, "lambda_return", recording_lambda_return)
+    agent = _tiny_agent(None if behavior == "dreamer_v1" else v3_module.DreamerV3Behavior, gamma=0.99)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        losses, metrics = agent.training_step(_batch())
+    discount, returns = seen[0]  # the imagined rollout's
+    assert discount.dtype == torch.float32 and returns.dtype == torch.float32
+    assert torch.all(discount == torch.tensor(0.99, dtype=torch.float32))  # not 0.98828125
+    assert losses["actor"].dtype == losses["critic"].dtype == torch.float32
+    assert metrics["actor/imagined_return"].dtype == torch.float32
+
+
+def test_lambda_return_computes_bf16_inputs_in_float32():
+    reward = torch.ones(100, 1, dtype=torch.bfloat16)
+    discount = torch.full((100, 1), 0.99)  # float32
+    got = lambda_return(reward, torch.zeros_like(reward), discount, torch.zeros(1, dtype=torch.bfloat16), 1.0)
+    assert got.dtype == torch.float32
+    # Σ_{k<100} 0.99^k = 63.40; in bf16 the sum stalls at a few units' resolution.
+    assert got[0, 0].item() == pytest.approx((1 - 0.99 ** 100) / 0.01, rel=1e-5)

@@ -36,6 +36,13 @@ def mp4_frames(path: Path) -> np.ndarray:
     return np.stack(frames)
 
 
+def fourcc(path: Path) -> str:
+    capture = cv2.VideoCapture(str(path))
+    code = int(capture.get(cv2.CAP_PROP_FOURCC))
+    capture.release()
+    return code.to_bytes(4, "little").decode().lower()
+
+
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
     run_dir = tmp_path_factory.mktemp("eval") / "run"
@@ -53,6 +60,7 @@ def test_eval_prints_mean_and_std_and_writes_json_and_mp4(run_dir):
     assert f"return {result['mean']:.1f} ± {result['std']:.1f}" in proc.stdout
     assert [Path(p).name for p in result["videos"]] == ["step200_eval_s10000_ep0.mp4", "step200_eval_s10000_ep1.mp4"]
     frames = mp4_frames(Path(result["videos"][0]))
+    assert fourcc(Path(result["videos"][0])) == "h264"  # H.264, what browsers play (PyAV's FFmpeg)
     assert frames.shape == (51, 64, 64, 3)  # 50 agent steps (100 env steps / action repeat 2) + the first frame
     assert frames.std() > 5  # a picture, not a blank
     # The same seed plays the same episodes.
@@ -72,6 +80,7 @@ def test_eval_on_the_train_videos_sees_other_backgrounds(run_dir):
 def test_training_writes_its_evaluation_video_as_mp4(run_dir):
     assert [m["step"] for m in read_metrics(run_dir) if "eval/return" in m] == [200]
     assert mp4_frames(run_dir / "videos" / "eval_200.mp4").shape == (51, 64, 64, 3)
+    assert fourcc(run_dir / "videos" / "eval_200.mp4") == "h264"
 
 
 def test_eval_of_a_folder_without_a_checkpoint_is_one_line(tmp_path):
@@ -110,3 +119,24 @@ def test_extra_evaluation_policies_are_refused_for_dreamer_v1_before_training(tm
                  f"hydra.run.dir={tmp_path / 'v1'}", check=False)
     assert proc.returncode != 0 and "extra_policies" in proc.stderr and "dreamer_v3" in proc.stderr
     assert not (tmp_path / "v1" / "metrics.jsonl").exists() or not read_metrics(tmp_path / "v1")
+
+
+def test_eval_with_the_default_seed_replays_the_training_time_evaluation_of_the_checkpoint(run_dir):
+    logged = [m for m in read_metrics(run_dir) if "eval/return" in m]
+    btrl_eval(str(run_dir), "--episodes", "1", "--no-video", "--out", str(run_dir / "replay"))
+    result = json.loads((run_dir / "replay" / "step200_eval_s10000.json").read_text())
+    assert result["mean"] == pytest.approx(logged[-1]["eval/return"], abs=1e-4)
+
+
+def test_eval_of_a_clean_run_replays_its_last_evaluation_and_says_clean_frames(tmp_path):
+    # Two evaluations of two episodes: the second must not continue the first's episodes (as it once did).
+    run_dir = tmp_path / "clean"
+    train("experiment=smoke", "background=none", "trainer.steps=400", "callbacks.evaluate.every=200",
+          "callbacks.evaluate.episodes=2", "callbacks.log_video=null", f"hydra.run.dir={run_dir}")
+    logged = {m["step"]: m for m in read_metrics(run_dir) if "eval/return" in m}
+    assert sorted(logged) == [200, 400]
+    proc = btrl_eval(str(run_dir), "--episodes", "2", "--no-video")
+    assert "2 episode(s) on clean frames" in proc.stdout and "videos" not in proc.stdout.splitlines()[0]
+    result = json.loads((run_dir / "eval" / "step400_eval_s10000.json").read_text())
+    assert result["mean"] == pytest.approx(logged[400]["eval/return"], abs=1e-4)
+    assert result["std"] == pytest.approx(logged[400]["eval/return_std"], abs=1e-4)

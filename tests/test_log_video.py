@@ -64,3 +64,35 @@ def test_open_loop_video_falls_back_to_training_windows_on_short_episodes(tmp_pa
 def test_length_must_be_a_positive_integer(bad) -> None:
     with pytest.raises(ConfigError, match="log_video.length"):
         LogVideo(length=bad)
+
+
+def test_mp4s_are_h264_that_read_back_as_written(tmp_path: Path) -> None:
+    import av
+    import cv2
+
+    from btrl.loggers import write_mp4
+
+    video = np.zeros((12, 33, 40, 3), np.uint8)  # an odd height: H.264's 4:2:0 needs even sides
+    video[:, :, :20] = (200, 40, 10)
+    path = write_mp4(tmp_path / "clip.mp4", video, fps=10)
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264" and stream.codec_context.pix_fmt == "yuv420p"
+        frames = [frame.to_ndarray(format="rgb24") for frame in container.decode(stream)]
+    assert len(frames) == 12 and frames[0].shape == (34, 40, 3)  # the odd row repeated
+    assert np.abs(frames[5][:33].astype(int) - video[5]).mean() < 4  # crf 18: close to the frames written
+    capture = cv2.VideoCapture(str(path))  # OpenCV reads it too (btrl's background loader, the tests)
+    assert int(capture.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little") in (b"h264", b"avc1")
+    capture.release()
+
+
+def test_mp4s_fall_back_to_opencvs_mp4v_without_an_h264_encoder(tmp_path: Path, monkeypatch) -> None:
+    import cv2
+
+    from btrl import loggers
+
+    monkeypatch.setattr(loggers, "_h264_available", lambda: False)
+    path = loggers.write_mp4(tmp_path / "clip.mp4", np.full((5, 32, 32, 3), 128, np.uint8), fps=10)
+    capture = cv2.VideoCapture(str(path))
+    assert int(capture.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little").lower() in (b"fmp4", b"mp4v")
+    capture.release()

@@ -1,4 +1,4 @@
-"""Issue 13's options: the (obs, embed, post, prior) signature, objective=none, target=prior, TPC, R2-Dreamer's BT
+"""The objective options: the (obs, embed, post, prior) signature, objective=none, target=prior, TPC, R2-Dreamer's BT
 form, the variance floor, the KL balance and free-nats modes."""
 
 from __future__ import annotations

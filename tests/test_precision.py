@@ -77,3 +77,25 @@ def test_experiment_cpu_builds_a_trainer_with_this_machines_precision():
         # `trainer.precision=32` on the command line reaches the Trainer as the number 32.
         cfg = compose(config_name="config", overrides=["trainer.precision=32"])
         assert instantiate(cfg.trainer, device="cpu", callbacks=[]).precision == "32"
+
+
+@pytest.mark.parametrize("capability, chosen", [((7, 0), "32"), ((7, 5), "32"), ((8, 0), "bf16"), ((9, 0), "bf16")])
+def test_auto_on_cuda_follows_the_gpus_capability(monkeypatch, capability, chosen):
+    """A V100 (7.0) or T4 (7.5) emulates bf16: float32; Ampere (8.0) and Hopper (9.0) compute in it: bf16."""
+    from btrl.trainer import Trainer
+
+    asked = []
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: asked.append(device) or capability)
+    assert resolve_precision("auto", torch.device("cuda:1")) == chosen
+    assert asked == [torch.device("cuda:1")]  # the training device's, not the current one's
+    # Through the Trainer, as `device=cuda trainer.precision=auto` builds it.
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    saved = torch.get_float32_matmul_precision(), torch.backends.cudnn.benchmark, torch.backends.cudnn.allow_tf32
+    try:
+        assert Trainer(device="cuda", precision="auto").precision == chosen
+    finally:
+        torch.set_float32_matmul_precision(saved[0])
+        torch.backends.cudnn.benchmark, torch.backends.cudnn.allow_tf32 = saved[1:]
+    if chosen == "32":
+        with pytest.warns(RuntimeWarning, match=r"trainer.precision=bf16 on cuda.*no native bf16"):
+            assert resolve_precision("bf16", torch.device("cuda")) == "bf16"

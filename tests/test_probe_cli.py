@@ -111,6 +111,30 @@ def test_btrl_probe_on_a_smoke_run_writes_every_target(cartpole_run, tmp_path):
     assert bad.returncode == 2 and "btrl-probe: error:" in bad.stderr
 
 
+def btrl_probe(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "btrl.probe", *args], cwd=ROOT, env=cli_env(), capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_btrl_probe_help_explains_every_argument_with_its_default():
+    proc = btrl_probe("--help")
+    assert proc.returncode == 0
+    text = " ".join(proc.stdout.split())  # argparse wraps lines
+    assert "RUN_DIR a training run's directory" in text
+    assert "(default: actor random)" in text and "(default 0)" in text and "(default 10;" in text
+    for flag in ("--episodes", "--policies", "--horizons", "--seed", "--device"):
+        assert text.split(flag)[-1].split("--")[0].strip(" ]."), flag  # each flag has words after it
+
+
+def test_btrl_probe_says_why_state_seen_is_missing_with_few_episodes(cartpole_run, tmp_path):
+    proc = btrl_probe(str(cartpole_run), "--episodes", "2", "--policies", "random", "--horizons", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    notes = [line for line in proc.stderr.splitlines() if line.startswith("btrl-probe: note:")]
+    assert len(notes) == 1 and "state_seen" in notes[0] and "at least 4" in notes[0]
+    report = json.loads((cartpole_run / "probe.json").read_text())
+    assert "state_seen" not in report["results"]["random"] and "state" in report["results"]["random"]
+
+
 def test_swingup_probe_on_the_smoke_run(cartpole_run, tmp_path):
     """benchmarks/swingup_probe.py on a real run (its scripted policy: tests/test_swingup_probe.py)."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -170,7 +194,19 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
     assert {(r["background"], r["target"], r["feature"]) for r in controls} == {
         (b, t, "actions@3") for b in ("none", "builtin") for t in ("state", "reward")}
     assert all(np.isfinite(r["r2_mean"]) for r in controls)
-    assert not out.with_suffix(".partial.jsonl").exists()  # merged into the report
+    assert not (tmp_path / "data" / "repr.partial.jsonl").exists()  # merged into the results file
+    assert {r["updates"] for r in report["rows"]} == {3, 0}  # the update count (0: the model-free controls)
+    # A second call merges: its rows replace those of the same key, other rows stay (bare --controls: no controls,
+    # where the default adds actions@15 and actions@50).
+    report["rows"].append({**report["rows"][0], "variant": "kept", "r2_mean": 0.5})
+    out.write_text(json.dumps(report))
+    proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
+                           "--variants", "dreamer", "--cache", str(tmp_path / "data"), "--out", str(out),
+                           "--figure", str(figure), "--jobs", "1", "--controls"],
+                          cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    merged = json.loads(out.read_text())
+    assert len(merged["rows"]) == len(report["rows"]) and len(merged["meta"]["runs"]) == 2
 
 
 def test_critic_probe_on_the_smoke_run(cartpole_run, tmp_path):

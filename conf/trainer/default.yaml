@@ -12,3 +12,7 @@ log_every: 100         # updates
 precision: "32"        # bf16 (autocast) or auto (bf16 where the hardware computes in it)
 max_nonfinite: 10      # consecutive skipped updates before the run stops
 num_envs: 1            # parallel training envs (worker processes when > 1)
+# CUDA only (nothing changes on a CPU): TF32 matmuls/convolutions and cuDNN's autotuner, both faster; turn both
+# off (trainer.tf32=false trainer.cudnn_benchmark=false) for runs that repeat bit for bit.
+tf32: true
+cudnn_benchmark: true

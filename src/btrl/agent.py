@@ -65,8 +65,8 @@ class Agent(nn.Module):
         """torch.compile the update's per-step functions: the RSSM filter step and the imagination step.
 
         Each is one small graph reused every step, so compiling takes seconds, not the minutes of the
-        unrolled loss; a failed compilation warns once and runs eagerly. On CUDA, mode='reduce-overhead'
-        adds CUDA graphs.
+        unrolled loss; a failed compilation (forward or backward) warns once and runs eagerly. `mode` is
+        torch.compile's; only the default (None) is tested: CUDA graphs (reduce-overhead) never ran here.
         """
         self.world_model.rssm.compile_steps(True, mode)
         self.behavior.compile_steps(True, mode)

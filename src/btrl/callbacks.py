@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import logging
 import os
+import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -214,12 +215,43 @@ class LogVideo:
                                       trainer.env_step, self.fps)
 
 
+def remaining_seconds(env_left: int, updates_left: int, step_seconds: float, steps_timed: int,
+                      update_seconds: float, updates_timed: int) -> float | None:
+    """Seconds a run still needs: env steps left at the measured cost of a step (collection, evaluations,
+    checkpoints) plus updates left at the measured cost of an update.
+
+    None while a cost that is still owed has not been measured: before the first update, the prefill's random
+    steps say nothing of what an update costs (a 50k run showed `ETA 1 min` with 30 min left).
+    """
+    if (env_left > 0 and steps_timed <= 0) or (updates_left > 0 and updates_timed <= 0):
+        return None
+    step_cost = step_seconds / steps_timed if steps_timed > 0 else 0.0
+    update_cost = update_seconds / updates_timed if updates_timed > 0 else 0.0
+    return max(env_left, 0) * step_cost + max(updates_left, 0) * update_cost
+
+
+def format_eta(seconds: float | None) -> str:
+    """'not known yet', '<1 min', '12 min' or '2 h 05 min'."""
+    if seconds is None or seconds != seconds:  # None or NaN
+        return "not known yet"
+    minutes = round(seconds / 60)
+    if seconds < 30:
+        return "<1 min"
+    return f"{minutes} min" if minutes < 60 else f"{minutes // 60} h {minutes % 60:02d} min"
+
+
 class ProgressBar:
     """tqdm over env steps with fps, last returns and ETA; the same as a line in the run's log every `log_every`.
+
+    The ETA counts the updates still owed (`trainer.total_updates`) at their measured cost, and the env steps
+    left at the cost of a step since training began (policy steps, evaluations); before the first update of
+    this fit it says `not known yet`. tqdm's own remaining time, from the env-step rate alone, is not shown.
 
     In a multirun the bar carries the trainer's label (`job 3: btrl cheetah_run s1`), so the jobs that a
     parallel launcher runs at once can be told apart, and each job's log (`<job>/train.log`) has its progress.
     """
+
+    BAR_FORMAT = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]"
 
     def __init__(self, refresh_every: int = 100, log_every: float = 0.1):
         self.refresh_every = refresh_every
@@ -227,18 +259,38 @@ class ProgressBar:
             raise ConfigError(f"callbacks.progress.log_every must be a fraction in (0, 1], got {log_every!r}")
         self.log_every = log_every  # of trainer.steps, between progress lines in the log
         self.bar = None
+        self.clock = time.perf_counter  # replaceable, so a test can set the times
 
     def on_fit_start(self, trainer: Any) -> None:
         from tqdm.auto import tqdm
 
         label = getattr(trainer, "label", None)
         self.bar = tqdm(total=trainer.steps, initial=trainer.env_step, unit="step", dynamic_ncols=True,
-                        desc=f"{label}: env steps" if label else "env steps",
+                        desc=f"{label}: env steps" if label else "env steps", bar_format=self.BAR_FORMAT,
                         disable=os.environ.get("BTRL_NO_PROGRESS") == "1")
         self.shown = trainer.env_step
         self.logged = trainer.env_step
+        # (clock, env step, update step, seconds in updates) at this fit's start, and after its first burst.
+        self._fit_start = (self.clock(), trainer.env_step, trainer.update_step, 0.0)
+        self._training_start: tuple[float, int, int, float] | None = None
         log.info(f"{label + ': ' if label else ''}env step {trainer.env_step} of {trainer.steps}: "
                  f"{'resuming' if trainer.env_step else 'starting'}")
+
+    def eta(self, trainer: Any) -> float | None:
+        """Seconds left (see `remaining_seconds`), or None while not known."""
+        now, spent = self.clock(), getattr(trainer, "update_seconds", 0.0)
+        start_time, start_step, start_update, _ = self._fit_start
+        if self._training_start is None and trainer.update_step > start_update:
+            self._training_start = (now, trainer.env_step, trainer.update_step, spent)
+        # A step's cost since training began (policy actions and evaluations cost more than random ones);
+        # the whole fit's until a step has followed the first burst.
+        since = self._training_start
+        if since is None or trainer.env_step <= since[1]:
+            since = (start_time, start_step, start_update, 0.0)
+        step_seconds = max(now - since[0] - (spent - since[3]), 0.0)
+        updates_left = max(getattr(trainer, "total_updates", 0) - trainer.update_step, 0)
+        return remaining_seconds(trainer.steps - trainer.env_step, updates_left, step_seconds,
+                                 trainer.env_step - since[1], spent, trainer.update_step - start_update)
 
     def _postfix(self, trainer: Any) -> dict[str, Any]:
         postfix = {"fps": f"{trainer.fps:.0f}", "updates": trainer.update_step}
@@ -249,16 +301,21 @@ class ProgressBar:
         return postfix
 
     def on_env_step(self, trainer: Any) -> None:
-        if trainer.env_step - self.shown >= self.refresh_every or trainer.env_step >= trainer.steps:
+        done = trainer.env_step >= trainer.steps
+        refresh = trainer.env_step - self.shown >= self.refresh_every or done
+        log_now = trainer.env_step - self.logged >= self.log_every * trainer.steps or done
+        if not (refresh or log_now):
+            return
+        eta = format_eta(self.eta(trainer))
+        if refresh:
             self.bar.update(trainer.env_step - self.shown)
             self.shown = trainer.env_step
-            self.bar.set_postfix(self._postfix(trainer), refresh=False)
-        if trainer.env_step - self.logged >= self.log_every * trainer.steps or trainer.env_step >= trainer.steps:
+            self.bar.set_postfix({**self._postfix(trainer), "ETA": eta}, refresh=False)
+        if log_now:
             self.logged = trainer.env_step
-            left = (trainer.steps - trainer.env_step) / trainer.fps if trainer.fps > 0 else float("nan")
             fields = ", ".join(f"{k} {v}" for k, v in self._postfix(trainer).items())
             log.info(f"env step {trainer.env_step}/{trainer.steps} ({trainer.env_step / trainer.steps:.0%}): "
-                     f"{fields}, ETA {left / 60:.0f} min")
+                     f"{fields}, ETA {eta}")
 
     def on_fit_end(self, trainer: Any) -> None:
         if self.bar is not None:

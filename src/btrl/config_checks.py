@@ -93,9 +93,20 @@ def validate(cfg: DictConfig) -> None:
     if cfg.trainer.batch_length > frames:
         raise ConfigError(f"trainer.batch_length ({cfg.trainer.batch_length}) is longer than an episode "
                           f"({frames} frames = env.episode_length / env.action_repeat + 1)")
+    _check_schedule(cfg)
     _check_task_and_background(cfg)
     _check_loggers(cfg)
     _check_settings_fit_their_targets(cfg)
+
+
+def _check_schedule(cfg: DictConfig) -> None:
+    """Refuse a run that ends before its prefill does: it would collect random episodes and train nothing."""
+    steps, prefill = cfg.trainer.steps, cfg.trainer.prefill
+    if steps <= prefill:
+        suggestion = steps // 5  # leaves most of the run for training
+        raise ConfigError(f"trainer.steps ({steps}) is not more than trainer.prefill ({prefill}), so the run would "
+                          f"only collect random episodes and train nothing; lower trainer.prefill "
+                          f"(e.g. trainer.prefill={suggestion}) or raise trainer.steps above {prefill}")
 
 
 # Hydra's own keys of a node, not arguments of its target.

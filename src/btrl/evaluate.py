@@ -1,7 +1,7 @@
 """`btrl-eval RUN`: play a trained run's actor (its mode, or `--policy sample`) for N episodes, without training.
 
 Prints the return as mean ± std, writes `<run>/eval/step<N>_<split>_s<seed>.json` (every return, the
-checkpoint's env step, split and seed) and each episode as an .mp4 next to it (OpenCV's mp4v codec).
+checkpoint's env step, split and seed) and each episode as an .mp4 next to it (H.264; OpenCV's mp4v without PyAV).
 `--split eval` (default) plays on the held-out eval videos, `--split train` on the training videos.
 The run comes back through `btrl.restore.restore_run` (config + checkpoint), the same as `btrl-probe`.
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,30 +19,9 @@ import numpy as np
 import torch
 
 from btrl.errors import ConfigError
+from btrl.rollout import eval_seed
 
-EVAL_SEED_OFFSET = 10_000  # the training's eval env is seeded with seed + 10000 (btrl.train.build)
 VIDEO_FPS = 20  # as LogVideo's default
-
-
-@torch.no_grad()
-def play_episode(agent: torch.nn.Module, env: Any, device: torch.device, record: bool = False,
-                 should_stop: Callable[[], bool] = lambda: False) -> tuple[float, np.ndarray | None] | None:
-    """One episode of the actor's mode: (return, frames (T, H, W, 3) if `record`); None if `should_stop()`."""
-    obs, _ = env.reset(seed=None)
-    state = agent.initial_state(1, device)
-    total, done, frames = 0.0, False, []
-    while not done:
-        if should_stop():
-            return None
-        if record:
-            frames.append(obs)
-        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
-        obs, reward, terminated, truncated, _ = env.step(action[0].cpu().numpy())
-        total += float(reward)
-        done = terminated or truncated
-    if record:
-        frames.append(obs)  # the last observation too: T = agent steps + 1
-    return total, (np.stack(frames) if record else None)
 
 
 def evaluate_run(run_dir: str | Path, episodes: int = 10, split: str = "eval", seed: int | None = None,
@@ -56,28 +35,26 @@ def evaluate_run(run_dir: str | Path, episodes: int = 10, split: str = "eval", s
     from btrl.behavior.dreamer_v3 import evaluating_with
     from btrl.loggers import write_mp4
     from btrl.restore import restore_run
-    from btrl.trainer import seed_everything
+    from btrl.rollout import play_episodes
 
     if episodes < 1:
         raise ConfigError(f"--episodes must be at least 1, got {episodes}")
     restored = restore_run(run_dir, device=device)
-    seed = int(restored.cfg.seed) + EVAL_SEED_OFFSET if seed is None else seed
-    seed_everything(seed)  # the posterior samples of the filter draw from torch's RNG
+    seed = eval_seed(restored.cfg.seed) if seed is None else seed
     out_dir = Path(out) if out is not None else restored.run_dir / "eval"
+    # Built with the seed the training's eval env had; play_episodes reseeds it anyway (and torch, in a fork).
     env = restored.make_env(split, seed)
-    returns, videos = [], []
     try:
         with evaluating_with(restored.agent.behavior, policy, "--policy") as policy_name:
-            stem = f"step{restored.env_step}_{split}_s{seed}" + ("" if policy_name == "mean" else f"_{policy_name}")
-            for i in range(episodes):
-                total, frames = play_episode(restored.agent, env, torch.device(device), record=video)
-                returns.append(total)
-                if video:
-                    videos.append(str(write_mp4(out_dir / f"{stem}_ep{i}.mp4", frames, VIDEO_FPS)))
+            returns, frames = play_episodes(restored.agent, env, torch.device(device), episodes, seed,
+                                            record=episodes if video else 0)
     finally:
         env.close()
+    stem = f"step{restored.env_step}_{split}_s{seed}" + ("" if policy_name == "mean" else f"_{policy_name}")
+    videos = [str(write_mp4(out_dir / f"{stem}_ep{i}.mp4", clip, VIDEO_FPS)) for i, clip in enumerate(frames)]
+    background = str(restored.cfg.background.source)
     result = {"run": str(restored.run_dir), "env_step": restored.env_step, "split": split, "seed": seed,
-              "policy": policy_name, "episodes": episodes, "mean": float(np.mean(returns)),
+              "background": background, "policy": policy_name, "episodes": episodes, "mean": float(np.mean(returns)),
               "std": float(np.std(returns)), "returns": returns, "videos": videos}
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{stem}.json"
@@ -94,7 +71,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--split", choices=("eval", "train"), default="eval",
                         help="background videos: the held-out eval ones (default) or the training ones")
     parser.add_argument("--seed", type=int, default=None,
-                        help="env and torch seed (default: the run's seed + 10000, as its training-time evaluations)")
+                        help="env and torch seed (default: the run's seed + 10000, that of its training-time "
+                             "evaluations: the same episodes, so the checkpoint's evaluation again)")
     parser.add_argument("--policy", choices=("mean", "sample"), default=None,
                         help="dreamer_v3 only: play the actor's mean or a policy sample (DreamerV3's evaluation); "
                              "default: the run's behavior.eval_policy")
@@ -108,8 +86,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as error:
         print(f"btrl-eval: error: {error}", file=sys.stderr)
         return 2
-    print(f"btrl-eval: {result['run']} at env step {result['env_step']}, {result['episodes']} episode(s) on the "
-          f"{result['split']} videos (seed {result['seed']}, {result['policy']} policy): "
+    # A run without backgrounds has no videos to split: its episodes are on clean frames.
+    where = ("clean frames (background none)" if result["background"] == "none"
+             else f"the {result['split']} videos")
+    print(f"btrl-eval: {result['run']} at env step {result['env_step']}, {result['episodes']} episode(s) on "
+          f"{where} (seed {result['seed']}, {result['policy']} policy): "
           f"return {result['mean']:.1f} ± {result['std']:.1f}")
     print(result["json"])
     for path in result["videos"]:

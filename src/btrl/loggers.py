@@ -77,11 +77,48 @@ def _gif_bytes(video: np.ndarray, fps: int) -> bytes:
 
 
 def write_mp4(path: str | Path, video: np.ndarray, fps: int = 20) -> Path:
-    """Write (T, H, W, 3) uint8 RGB frames as an .mp4 (OpenCV's mp4v codec); returns the path."""
-    import cv2
+    """Write (T, H, W, 3) uint8 RGB frames as an .mp4, H.264 where PyAV's FFmpeg has it, else mp4v; returns the path.
 
+    H.264 (yuv420p) is what browsers, VS Code and notebooks play; OpenCV's pip wheels cannot encode it, and their
+    mp4v (MPEG-4 part 2) plays only in desktop players, so it is the fallback.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    assert video.ndim == 4 and video.shape[-1] == 3 and video.dtype == np.uint8, video.shape  # (T, H, W, 3)
+    if _h264_available():
+        _write_h264(path, video, fps)
+    else:
+        _write_mp4v(path, video, fps)
+    return path
+
+
+def _h264_available() -> bool:
+    try:
+        import av
+    except ImportError:
+        return False
+    return "libx264" in av.codecs_available
+
+
+def _write_h264(path: Path, video: np.ndarray, fps: int) -> None:
+    import av
+
+    # yuv420p halves the chroma resolution: H.264 needs even sides, so an odd row or column is repeated.
+    t, h, w, _ = video.shape
+    video = np.pad(video, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+    with av.open(str(path), "w", options={"movflags": "+faststart"}) as container:  # playable while loading
+        stream = container.add_stream("libx264", rate=int(fps))
+        stream.width, stream.height, stream.pix_fmt = w + w % 2, h + h % 2, "yuv420p"
+        # crf 18: near-lossless to the eye at 64 px, where the default's blocks are visible; still small files.
+        stream.options = {"crf": "18", "preset": "veryfast"}
+        for frame in video:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")))
+        container.mux(stream.encode())  # flush the encoder's delayed frames
+
+
+def _write_mp4v(path: Path, video: np.ndarray, fps: int) -> None:
+    import cv2
+
     t, h, w, _ = video.shape
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
     if not writer.isOpened():
@@ -91,7 +128,6 @@ def write_mp4(path: str | Path, video: np.ndarray, fps: int = 20) -> Path:
             writer.write(np.ascontiguousarray(frame[..., ::-1]))  # OpenCV wants BGR
     finally:
         writer.release()
-    return path
 
 
 class TensorBoardLogger:

@@ -24,6 +24,7 @@ log = logging.getLogger(__name__)
 
 POLICIES = ("actor", "random", "held")
 HORIZONS = (1, 15)
+STATE_SEEN_EPISODES = 4  # btrl.analysis.probes fits state_seen only on >= 4 training episodes (two per half)
 
 
 def held_random_actions(rng: np.random.Generator, action_dim: int, max_hold: int = 20) -> Callable[[], np.ndarray]:
@@ -45,11 +46,14 @@ def held_random_actions(rng: np.random.Generator, action_dim: int, max_hold: int
 
 def collect_episodes(env, n: int, policy: str | Callable[[dict], np.ndarray], seed: int,
                      agent: torch.nn.Module | None = None, device: torch.device | str = "cpu", progress: bool = False,
-                     should_stop: Callable[[], bool] = lambda: False) -> list[dict[str, np.ndarray]]:
+                     should_stop: Callable[[], bool] = lambda: False,
+                     actor_obs: str | None = None) -> list[dict[str, np.ndarray]]:
     """`n` episodes of `env` in the replay's format (with `state`, `video`, `frame`).
 
     policy: 'actor' (the agent's mode, no exploration noise), 'random' (uniform each step), 'held', or a
     function of the env's last info dict (e.g. a scripted controller reading info['observation']).
+    actor_obs: an info key the actor reads instead of the observation, e.g. 'clean_obs' (a NaturalBackground
+    with clean_obs_in_info): the run's policy acts on the clean frames while the episode records the natural ones.
     Episode i resets with seed + i, so a set of episodes is the same on every call. When `should_stop()`
     turns true (a stop signal during training) the episodes finished so far are returned.
     """
@@ -76,7 +80,8 @@ def collect_episodes(env, n: int, policy: str | Callable[[dict], np.ndarray], se
                 return episodes
             if policy == "actor":
                 with torch.no_grad():
-                    action_t, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
+                    seen = obs if actor_obs is None else info[actor_obs]
+                    action_t, state = agent.act(torch.as_tensor(seen, device=device)[None], state, explore=False)
                 action = action_t[0].float().cpu().numpy()
             elif policy == "held":
                 action = held()
@@ -167,17 +172,28 @@ def main(argv: list[str] | None = None) -> None:
     """Console script `btrl-probe RUN_DIR`."""
     parser = argparse.ArgumentParser(prog="btrl-probe", description="Linear probes of a run's latent state: "
                                      "task state, reward and background leakage; writes RUN_DIR/probe.json.")
-    parser.add_argument("run_dir", type=Path)
-    parser.add_argument("--episodes", type=int, default=10, help="episodes per split and policy (default 10)")
-    parser.add_argument("--policies", nargs="+", default=["actor", "random"], choices=POLICIES)
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+                        help="a training run's directory (with .hydra/ and checkpoints/); its latest checkpoint "
+                             "is probed")
+    parser.add_argument("--episodes", type=int, default=10,
+                        help="episodes per split and policy (default 10; state_seen needs at least "
+                             f"{STATE_SEEN_EPISODES})")
+    parser.add_argument("--policies", nargs="+", default=["actor", "random"], choices=POLICIES,
+                        help="who acts in the probed episodes: the run's actor (its mode), uniform random "
+                             "actions, or random actions held 1-20 steps (default: actor random)")
     parser.add_argument("--horizons", nargs="+", type=int, default=list(HORIZONS),
                         help="open-loop prior steps k to probe (default 1 15)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the probed episodes: their initial states, videos and random actions "
+                             "(default 0)")
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     args = parser.parse_args(argv)
     import logging
 
     logging.getLogger("absl").setLevel(logging.ERROR)  # dm_control's deprecation notice on every env
+    if 2 <= args.episodes < STATE_SEEN_EPISODES:
+        print(f"btrl-probe: note: no state_seen with --episodes {args.episodes}: it fits on half of the training "
+              f"episodes and scores on the other half, so it needs at least {STATE_SEEN_EPISODES}", file=sys.stderr)
     try:
         report = probe_run(args.run_dir, args.episodes, args.policies, args.horizons, args.seed, args.device)
     except (ConfigError, ValueError) as error:
@@ -203,6 +219,9 @@ class Probe:
         if train_episodes < 2:
             raise ConfigError(f"callbacks.probe.train_episodes must be >= 2 (the penalty is cross-validated "
                               f"over episodes), got {train_episodes}")
+        if train_episodes < STATE_SEEN_EPISODES:  # said once, so a missing probe/state_seen row is not a mystery
+            log.info(f"callbacks.probe.train_episodes={train_episodes}: no probe/state_seen (it needs at least "
+                     f"{STATE_SEEN_EPISODES} training episodes, half to fit and half to score)")
         self.every, self.episodes, self.train_episodes = every, episodes, train_episodes
         self.horizons = tuple(int(k) for k in horizons)
         self.last: dict[str, float] = {}

@@ -110,6 +110,49 @@ def build(cfg: DictConfig, run_dir: Path, label: str | None = None):
     return trainer, agent, train_env, eval_env, replay, loggers, checkpoint
 
 
+def gl_renderer(env) -> str:
+    """GL_RENDERER of the env's render context (an NVIDIA GPU through EGL, or Mesa's software `llvmpipe`);
+    `unknown (MUJOCO_GL=...)` where the context cannot be asked."""
+    try:
+        from OpenGL import GL
+
+        with env.unwrapped.physics.contexts.gl.make_current() as ctx:
+            name = ctx.call(GL.glGetString, GL.GL_RENDERER)
+        return name.decode() if isinstance(name, bytes) else str(name)
+    except Exception:  # no GL context (a stub env), or PyOpenGL without the backend: say what was asked for
+        return f"unknown (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')})"
+
+
+def render_on_training_gpu(device: str) -> str | None:
+    """MuJoCo's EGL renders on the GPU that trains (MUJOCO_EGL_DEVICE_ID, unless set); returns its value.
+
+    Called before anything imports dm_control (validate does, for the task names): its EGL display is made then.
+    """
+    from btrl.envs.dmc import render_on_gpu
+    from btrl.trainer import resolve_device
+
+    try:
+        resolved = resolve_device(str(device))
+    except RuntimeError as error:  # not a device name torch knows
+        raise ConfigError(f"device={device}: {str(error).splitlines()[0] if str(error) else error!r}") from None
+    return render_on_gpu((resolved.index or 0) if resolved.type == "cuda" else None)
+
+
+def describe_hardware(trainer, eval_env) -> dict:
+    """What this run computes and renders on: device, GPU, precision, torch/CUDA versions, GL renderer."""
+    device = trainer.device
+    info = {"device": str(device), "precision": trainer.precision, "torch": torch.__version__,
+            "cuda": torch.version.cuda, "mujoco_gl": os.environ.get("MUJOCO_GL"),
+            "egl_device_id": os.environ.get("MUJOCO_EGL_DEVICE_ID"), "gl_renderer": gl_renderer(eval_env)}
+    if device.type == "cuda":
+        major, minor = torch.cuda.get_device_capability(device)
+        info.update({"gpu": torch.cuda.get_device_name(device), "gpu_capability": f"{major}.{minor}",
+                     "tf32": trainer.tf32, "cudnn_benchmark": trainer.cudnn_benchmark})
+    else:
+        info.update({"gpu": None, "gpu_capability": None, "torch_threads": torch.get_num_threads()})
+    return info
+
+
 def _quiet_third_party_logs() -> None:
     # dm_control and PyOpenGL log at INFO on every start (backend choice, a MuJoCo deprecation notice).
     logging.getLogger("absl").setLevel(logging.ERROR)
@@ -142,6 +185,7 @@ def run(cfg: DictConfig) -> Path:
     _quiet_third_party_logs()
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
+        render_on_training_gpu(cfg.device)
         validate(cfg)
         if cfg.resume:
             run_dir = Path(cfg.resume)
@@ -151,15 +195,19 @@ def run(cfg: DictConfig) -> Path:
             print("btrl: no GPU found; a full-size run wants one. For a small model sized for a CPU "
                   f"({CPU_RUN_TIME} for its 50k env steps), add experiment=cpu.", file=sys.stderr)
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "run.json").write_text(json.dumps({
-            "objective": HydraConfig.get().runtime.choices.get("objective"), "task": cfg.task.name,
-            "background": str(cfg.background.source), "seed": cfg.seed}) + "\n")
+        run_info = {"objective": HydraConfig.get().runtime.choices.get("objective"), "task": cfg.task.name,
+                    "background": str(cfg.background.source), "seed": cfg.seed}
+        (run_dir / "run.json").write_text(json.dumps(run_info) + "\n")
         seed_everything(cfg.seed)  # before build: the initial weights come from torch's RNG
         trainer, agent, train_env, eval_env, replay, loggers, checkpoint = build(cfg, run_dir, _job_label(cfg))
     except ConfigError:
         if not cfg.resume:
             _remove_stray_run_dir(run_dir)
         raise
+    # What ran where: a resumed run records the machine of its latest start.
+    hardware = describe_hardware(trainer, eval_env)
+    (run_dir / "run.json").write_text(json.dumps({**run_info, **hardware}) + "\n")
+    log.info("hardware: " + ", ".join(f"{k} {v}" for k, v in hardware.items() if v is not None))
     log.info(f"run directory {run_dir}: {HydraConfig.get().runtime.choices.get('objective')} on "
              f"{cfg.task.name} ({cfg.background.source} background), seed {cfg.seed}, {cfg.trainer.steps} env steps")
     trainer.set_seed(cfg.seed)
@@ -278,6 +326,7 @@ def precheck(args: list[str]) -> None:
     cfg = check_overrides(args)
     if cfg is None or "-m" in args or "--multirun" in args:
         return
+    render_on_training_gpu(cfg.device)  # before validate imports dm_control
     validate(cfg)
     if cfg.resume:
         check_run_dir(cfg.resume)

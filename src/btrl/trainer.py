@@ -23,6 +23,7 @@ from torch import Tensor
 
 from btrl.errors import ConfigError
 from btrl.precision import resolve_precision
+from btrl.rollout import seed_everything  # below trainer and evaluate
 
 log = logging.getLogger(__name__)
 
@@ -31,18 +32,26 @@ class NonFiniteError(RuntimeError):
     """Raised after too many consecutive updates with a non-finite loss or gradient."""
 
 
-def seed_everything(seed: int) -> None:
-    """Seed python, numpy and torch (CPU and every GPU)."""
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
+def _skips_on_device(optimizer: torch.optim.Optimizer) -> bool:
+    """Whether `optimizer` can skip a step on the device: a fused Adam(W) whose state exists (a first step
+    would create it even when skipped)."""
+    return (isinstance(optimizer, (torch.optim.Adam, torch.optim.AdamW)) and bool(optimizer.state)
+            and all(group.get("fused") for group in optimizer.param_groups))
 
 
 def resolve_device(device: str) -> torch.device:
-    """'auto' picks CUDA when present, else CPU."""
+    """'auto' picks CUDA when present, else CPU; `cuda:N` is made the process's current CUDA device."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+    resolved = torch.device(device)
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={device}, but torch {torch.__version__} sees no CUDA device "
+                          "(torch.cuda.is_available() is False)")
+    if resolved.type == "cuda" and resolved.index is not None:
+        # What names no index (cuBLAS/cuDNN handles, torch.cuda.* calls, a tensor made on "cuda") goes to the
+        # current device, GPU 0 unless set: without this a cuda:1 run also allocates and computes on GPU 0.
+        torch.cuda.set_device(resolved)
+    return resolved
 
 
 class Trainer:
@@ -51,7 +60,8 @@ class Trainer:
     def __init__(self, steps: int = 500_000, prefill: int = 5000, train_every: int = 1000,
                  train_ratio: float = 0.1, pretrain: int = 0, batch_size: int = 50, batch_length: int = 50,
                  behavior_updates: int = 1, log_every: int = 100, precision: str = "32", max_nonfinite: int = 10,
-                 num_envs: int = 1, device: str = "auto", callbacks: Iterable[Any] = (), label: str | None = None):
+                 num_envs: int = 1, tf32: bool = True, cudnn_benchmark: bool = True, device: str = "auto",
+                 callbacks: Iterable[Any] = (), label: str | None = None):
         for name, value in {"steps": steps, "train_every": train_every, "batch_size": batch_size,
                             "batch_length": batch_length, "behavior_updates": behavior_updates,
                             "log_every": log_every,
@@ -63,6 +73,9 @@ class Trainer:
                 raise ConfigError(f"trainer.{name} must be a non-negative integer, got {value!r}")
         if not train_ratio > 0:
             raise ConfigError(f"trainer.train_ratio must be positive, got {train_ratio!r}")
+        for name, value in {"tf32": tf32, "cudnn_benchmark": cudnn_benchmark}.items():
+            if not isinstance(value, bool):
+                raise ConfigError(f"trainer.{name} must be true or false, got {value!r}")
         self.steps, self.prefill, self.train_every, self.train_ratio = steps, prefill, train_every, train_ratio
         self.pretrain = pretrain
         self.batch_size, self.batch_length, self.log_every = batch_size, batch_length, log_every
@@ -70,14 +83,21 @@ class Trainer:
         self.max_nonfinite, self.num_envs = max_nonfinite, num_envs
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)  # "32" or "bf16"
+        self.tf32, self.cudnn_benchmark = tf32, cudnn_benchmark
+        self._configure_backends()
         self.callbacks = list(callbacks)
         self.label = label  # e.g. "job 3: btrl cheetah_run s1" in a multirun: names the progress bar
         # Counters saved in checkpoints.
         self.env_step = 0
         self.update_step = 0
         self.episodes = 0
-        self.skipped_updates = 0
-        self.nonfinite_streak = 0
+        # Non-finite updates: counted on the device inside an update (no host sync), read back by
+        # `_sync_health` at log steps, burst ends and when a streak could have reached max_nonfinite.
+        self._skipped, self._streak, self._hit = 0, 0, -1  # as of the last sync (_hit: update of a full streak)
+        self._skipped_logged = 0
+        self._unsynced = 0  # updates recorded on the device since then
+        self._health: Tensor | None = None  # (3,) int64 on the device: skipped since the sync, streak, update hit
+        self._bad: dict[str, Tensor] = {}  # name -> () bool: non-finite in the last skipped update
         # Step-scheduled work a stop signal cut off at env_step ('evaluate', 'probe', ...): saved with the
         # checkpoint, so the resumed run does it first (on_resume) and its row is not missing from the curves.
         self.owed: set[str] = set()
@@ -88,8 +108,37 @@ class Trainer:
         self.last_eval_return: float | None = None
         self.last_eval_frames: np.ndarray | None = None
         self.fps = 0.0  # env steps per second since this fit started (a resume starts a new count)
+        self.update_seconds = 0.0  # wall time in update bursts since this fit started (the progress bar's ETA)
         self._seed = 0
         self._handling_signals = False
+
+    def _configure_backends(self) -> None:
+        """On CUDA: TF32 matmuls and convolutions, and cuDNN's autotuner, unless turned off (`trainer.tf32=false
+        trainer.cudnn_benchmark=false`, for runs that repeat bit for bit); nothing on a CPU."""
+        if self.device.type != "cuda":
+            return
+        # TF32 keeps float32's range with a 10-bit mantissa in matmuls: ~2x faster on Ampere and later.
+        torch.set_float32_matmul_precision("high" if self.tf32 else "highest")
+        torch.backends.cudnn.allow_tf32 = self.tf32
+        # The autotuner picks the fastest convolution per shape; its choice can differ between runs.
+        torch.backends.cudnn.benchmark = self.cudnn_benchmark
+
+    @property
+    def skipped_updates(self) -> int:
+        """Updates skipped for a non-finite loss or gradient, over the run (reading it syncs the device)."""
+        self._sync_health(check=False)
+        return self._skipped
+
+    @skipped_updates.setter
+    def skipped_updates(self, value: int) -> None:
+        self._sync_health(check=False)
+        self._skipped = self._skipped_logged = value
+
+    @property
+    def nonfinite_streak(self) -> int:
+        """Consecutive skipped updates up to the last one (reading it syncs the device)."""
+        self._sync_health(check=False)
+        return self._streak
 
     # ----------------------------------------------------------------------------------- the loop
     def fit(self, agent: torch.nn.Module, train_envs: Any, eval_env: Any, replay: Any, loggers: Any,
@@ -109,6 +158,7 @@ class Trainer:
         self.optimizers = agent.configure_optimizers()
         if checkpoint is not None:
             self.load_state_dict(checkpoint)
+        self.update_seconds = 0.0
         self._call("on_fit_start")
         self._fps_clock = self._fit_clock = (time.perf_counter(), self.env_step)
         self.crashed = False
@@ -160,10 +210,15 @@ class Trainer:
                     group["lr"] = spec.lr + (spec.lr_end - spec.lr) * progress
 
     def _train_burst(self) -> None:
-        for _ in range(max(0, self._updates_owed(self.env_step) - self.update_step)):
-            self.update()
-            if self.should_stop:
-                return
+        start = time.perf_counter()
+        try:
+            for _ in range(max(0, self._updates_owed(self.env_step) - self.update_step)):
+                self.update()
+                if self.should_stop:
+                    break
+            self._sync_health()  # one read per burst: the skip count is logged at the step it happened
+        finally:
+            self.update_seconds += time.perf_counter() - start
 
     # ------------------------------------------------------------------------------- collection
     def set_seed(self, seed: int) -> None:
@@ -202,27 +257,31 @@ class Trainer:
     def update(self) -> dict[str, Tensor]:
         """One update of every optimizer on a fresh batch, then `behavior_updates - 1` more of the actor and
         critic from the same batch's posterior states. Anything non-finite skips the rest of the update (the
-        consecutive-skip count is of updates, not of optimizer steps)."""
+        consecutive-skip count is of updates, not of optimizer steps).
+
+        No host sync outside log steps: a non-finite step is skipped on the device (`_step`) and counted there;
+        the counts are read every `log_every` updates, at the end of a burst, and whenever the streak could
+        have reached `max_nonfinite` since the last read, so the run still stops at exactly that update.
+        """
         log_now = (self.update_step + 1) % self.log_every == 0
         self._anneal_learning_rates()
         batch = self._batch_to_device(self.replay.sample(self.batch_size, self.batch_length))
         with self._autocast():
             losses, metrics = self.agent.training_step(batch, diagnostics=log_now)
         self._call("on_before_backward", losses=losses)
-        norms, finite = self._step(losses)
+        norms, finite, bad = self._step(losses)
         for _ in range(self.behavior_updates - 1):
-            if not finite:
-                break
+            # Run even after a skipped step (masked, as deciding would need a sync); rare, so cheap.
             with self._autocast():
                 losses, behavior_metrics = self.agent.behavior_step()
-            step_norms, finite = self._step(losses)
+            step_norms, finite, step_bad = self._step(losses, finite)
             norms.update(step_norms)
+            bad.update({k: v | bad[k] if k in bad else v for k, v in step_bad.items()})
             metrics.update(behavior_metrics)  # the last behaviour update's, as logged for one update
-        if finite:
-            self.nonfinite_streak = 0
-        else:
-            self._skip_update(losses, norms)
+        self._record_health(finite, bad)
         self.update_step += 1
+        if log_now or self._streak + self._unsynced >= self.max_nonfinite:
+            self._sync_health()
         metrics.update({f"grad_norm/{name}": norm.detach() for name, norm in norms.items()})
         if log_now:
             self._log_update(metrics)
@@ -231,9 +290,13 @@ class Trainer:
     def _autocast(self) -> contextlib.AbstractContextManager:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
-    def _step(self, losses: dict[str, Tensor]) -> tuple[dict[str, Tensor], bool]:
+    def _step(self, losses: dict[str, Tensor], finite_so_far: Tensor | None = None
+              ) -> tuple[dict[str, Tensor], Tensor, dict[str, Tensor]]:
         """Backward and clip for the optimizers named in `losses`, and their step if every loss and gradient
-        norm is finite; returns the norms and whether it stepped."""
+        norm is finite (and `finite_so_far`, the update's earlier steps' flag, is true).
+
+        Returns the norms, the update's flag so far (() bool on the device) and which values were non-finite.
+        """
         specs = {name: self.optimizers[name] for name in losses}
         for spec in specs.values():
             spec.optimizer.zero_grad(set_to_none=True)
@@ -241,25 +304,56 @@ class Trainer:
         # (the behaviour learner freezes the world model and critic while it imagines).
         torch.stack([loss.float() for loss in losses.values()]).sum().backward()
         norms = {name: torch.nn.utils.clip_grad_norm_(spec.params, spec.clip) for name, spec in specs.items()}
-        health = torch.stack([*(loss.detach().float() for loss in losses.values()), *norms.values()])
-        finite = bool(torch.isfinite(health).all())  # the one host sync of an optimizer step
-        if finite:
+        bad = {**{f"loss/{k}": ~torch.isfinite(v.detach().float()).all() for k, v in losses.items()},
+               **{f"grad_norm/{k}": ~torch.isfinite(v) for k, v in norms.items()}}
+        finite = ~torch.stack(list(bad.values())).any()  # ()
+        if finite_so_far is not None:
+            finite = finite & finite_so_far
+        if all(_skips_on_device(spec.optimizer) for spec in specs.values()):
+            # Fused Adam reads GradScaler's found_inf on the device and leaves parameters and moments as they
+            # were where it is 1: a skipped step without a host sync.
+            found_inf = (~finite).float()
+            for spec in specs.values():
+                spec.optimizer.found_inf = found_inf
+                try:
+                    spec.optimizer.step()
+                finally:
+                    del spec.optimizer.found_inf
+        elif bool(finite):  # a host sync: another optimizer, or one whose state a first step would create
             for spec in specs.values():
                 spec.optimizer.step()
-        return norms, finite
+        return norms, finite, bad
 
-    def _skip_update(self, losses: dict[str, Tensor], norms: dict[str, Tensor]) -> None:
-        for spec in self.optimizers.values():
-            spec.optimizer.zero_grad(set_to_none=True)
-        self.skipped_updates += 1
-        self.nonfinite_streak += 1
-        bad = [f"loss/{k}" for k, v in losses.items() if not torch.isfinite(v).all()]
-        bad += [f"grad_norm/{k}" for k, v in norms.items() if not torch.isfinite(v).all()]
-        self.loggers.log_scalars({"train/skipped_updates": self.skipped_updates}, self.env_step)
-        if self.nonfinite_streak >= self.max_nonfinite:
+    def _record_health(self, finite: Tensor, bad: dict[str, Tensor]) -> None:
+        """Count a skipped update and the streak on the device; mark the update where it reached max_nonfinite."""
+        if self._health is None:
+            self._health = torch.tensor([0, self._streak, -1], dtype=torch.int64, device=self.device)
+        skipped = (~finite).long()
+        streak = (self._health[1] + 1) * skipped
+        first_full = (streak >= self.max_nonfinite) & (self._health[2] < 0)
+        hit = torch.where(first_full, self.update_step, self._health[2])
+        self._health = torch.stack([self._health[0] + skipped, streak, hit])
+        self._bad = {k: torch.where(finite, self._bad.get(k, v), v) for k, v in bad.items()}
+        self._unsynced += 1
+
+    def _sync_health(self, check: bool = True) -> None:
+        """Read the device's skip counts (one host sync); with `check`, log new skips and raise NonFiniteError
+        when a streak reached max_nonfinite."""
+        if self._health is not None and self._unsynced:
+            skipped, self._streak, self._hit = self._health.tolist()
+            self._skipped += skipped
+            self._health = torch.stack([torch.zeros_like(self._health[0]), self._health[1], self._health[2]])
+            self._unsynced = 0
+        if not check:
+            return
+        if self._skipped != self._skipped_logged:
+            self._skipped_logged = self._skipped
+            self.loggers.log_scalars({"train/skipped_updates": self._skipped}, self.env_step)
+        if self._hit >= 0:
+            names = [k for k, v in zip(self._bad, torch.stack(list(self._bad.values())).tolist()) if v]
             raise NonFiniteError(
-                f"{self.nonfinite_streak} updates in a row had non-finite values in {', '.join(bad)} "
-                f"(at env step {self.env_step}, update {self.update_step}); the last good checkpoint "
+                f"{self.max_nonfinite} updates in a row had non-finite values in {', '.join(names)} "
+                f"(at env step {self.env_step}, update {self._hit}); the last good checkpoint "
                 f"is kept in {self.run_dir / 'checkpoints'}")
 
     def _log_update(self, metrics: dict[str, Tensor]) -> None:
@@ -287,18 +381,18 @@ class Trainer:
         A stop signal abandons the evaluation at once: nothing is logged (a partial evaluation is no row).
         """
         from btrl.behavior.dreamer_v3 import evaluating_with
-        from btrl.evaluate import play_episode
+        from btrl.rollout import eval_seed, play_episodes
 
-        returns, frames = [], None
+        # Every evaluation plays the same episodes (eval env and torch from the run's eval seed, torch in a
+        # fork): `btrl-eval` replays it from the checkpoint, and evaluating leaves training's RNG untouched.
         with evaluating_with(self.agent.behavior, policy, "an evaluation's policy"):
-            for i in range(episodes):
-                played = play_episode(self.agent, self.eval_env, self.device, record=record and i == 0,
-                                      should_stop=lambda: self.should_stop)
-                if played is None:
-                    log.info(f"env step {self.env_step}: evaluation abandoned by the stop signal")
-                    return {}
-                returns.append(played[0])
-                frames = played[1] if i == 0 else frames
+            played = play_episodes(self.agent, self.eval_env, self.device, episodes, eval_seed(self._seed),
+                                   record=int(record), should_stop=lambda: self.should_stop)
+        if played is None:
+            log.info(f"env step {self.env_step}: evaluation abandoned by the stop signal")
+            return {}
+        returns, videos = played
+        frames = videos[0] if videos else None
         key = "eval/return" if policy is None else f"eval/return_{policy}_policy"
         result = {key: float(np.mean(returns)), f"{key}_std": float(np.std(returns))}
         if policy is None:  # the run's own evaluation: what the progress bar and LogVideo show
@@ -319,7 +413,8 @@ class Trainer:
                          "skipped_updates": self.skipped_updates, "owed": sorted(self.owed)},
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
                     "torch": torch.get_rng_state(), "action": self.collector.rng.bit_generator.state,
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+                    # The training device's generator only: a checkpoint of a 2-GPU machine resumes on 1 GPU.
+                    "cuda": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
                     "noise": None if self.collector.noise is None else self.collector.noise.state_dict()},
         }
 
@@ -339,8 +434,12 @@ class Trainer:
         self.collector.rng.bit_generator.state = rng["action"]
         if rng.get("noise") is not None and self.collector.noise is not None:
             self.collector.noise.load_state_dict(rng["noise"])
-        if rng.get("cuda") is not None and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(rng["cuda"])
+        cuda_state = rng.get("cuda")
+        if cuda_state is not None and self.device.type == "cuda":
+            if isinstance(cuda_state, (list, tuple)):  # older checkpoints: every visible GPU's (get_rng_state_all)
+                index = self.device.index or 0
+                cuda_state = cuda_state[index] if index < len(cuda_state) else cuda_state[0]
+            torch.cuda.set_rng_state(cuda_state, self.device)
 
     # ---------------------------------------------------------------------------------- plumbing
     def _call(self, hook: str, **kwargs: Any) -> None:

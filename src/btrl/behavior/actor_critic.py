@@ -23,23 +23,47 @@ from btrl.world_model.rssm import RSSMState
 
 
 def lambda_return(reward: Tensor, value: Tensor, discount: Tensor, bootstrap: Tensor,
-                  lambda_: float) -> Tensor:
+                  lambda_: float, unrolled: bool | None = None) -> Tensor:
     """λ-returns G_t = r_t + γ_t ((1 − λ) v_t + λ G_{t+1}), with G_H = bootstrap.
 
     reward, value, discount: (H, N), where index t describes the transition *into* state t+1:
     reward[t] = r(s_{t+1}), value[t] = v(s_{t+1}), discount[t] = γ. bootstrap: (N,), usually v(s_H).
+    unrolled: the recursion as a dozen whole-horizon ops instead of ~3H per-step ones; None: on any device but
+    a CPU, where a kernel launch costs more than the H-fold arithmetic (measured on a CPU, the loop is as fast
+    at experiment=cpu sizes and 4x faster at 50 x 50).
     Returns (H, N): the target for the state each step starts from.
     """
     assert reward.shape == value.shape == discount.shape, (reward.shape, value.shape, discount.shape)
     assert bootstrap.shape == reward.shape[1:], (bootstrap.shape, reward.shape)
+    # At least float32, also from bf16 inputs under autocast: a bf16 sum over the horizon loses the small
+    # terms, and a bf16 γ = 0.99 is 0.98828125 (an 85-step horizon instead of 100). float64 stays float64.
+    dtype = torch.promote_types(torch.promote_types(reward.dtype, value.dtype),
+                                torch.promote_types(discount.dtype, torch.float32))
+    reward, value, discount, bootstrap = (x.to(dtype) for x in (reward, value, discount, bootstrap))
     # The (1 − λ) part does not depend on later returns, so compute it for all steps at once.
-    inputs = reward + discount * (1.0 - lambda_) * value
+    inputs = reward + discount * (1.0 - lambda_) * value  # (H, N)
+    if unrolled if unrolled is not None else reward.device.type != "cpu":
+        return _unrolled_recursion(inputs, discount * lambda_, bootstrap)
     returns = []
     last = bootstrap
     for t in reversed(range(reward.shape[0])):
         last = inputs[t] + discount[t] * lambda_ * last
         returns.append(last)
     return torch.stack(returns[::-1])
+
+
+def _unrolled_recursion(inputs: Tensor, c: Tensor, bootstrap: Tensor) -> Tensor:
+    """G_t = x_t + c_t G_{t+1}, G_H = bootstrap, as G_t = Σ_{k≥t} (Π_{t≤j<k} c_j) x_k + (Π_{j≥t} c_j) G_H.
+
+    inputs x, c: (H, N); bootstrap (N,). Products by cumprod, not division, so a zero c (λ = 0, a terminal
+    discount) is exact.
+    """
+    horizon = inputs.shape[0]
+    lower = torch.ones(horizon, horizon, dtype=torch.bool, device=c.device).tril()[..., None]  # (j, t, 1): j ≥ t
+    one = torch.ones((), dtype=c.dtype, device=c.device)
+    prods = torch.where(lower, c[:, None], one).cumprod(0)  # (j, t, N): Π_{t≤i≤j} c_i, 1 for j < t
+    weights = torch.cat([torch.ones_like(prods[:1]), prods[:-1]], 0) * lower  # (k, t, N): x_k's weight in G_t
+    return (weights * inputs[:, None]).sum(0) + prods[-1] * bootstrap  # (H, N)
 
 
 @contextlib.contextmanager
@@ -214,12 +238,14 @@ class ActorCritic(nn.Module):
             # Actions are reparameterised samples, so the return's gradient reaches the actor through the
             # frozen dynamics, reward head and critic.
             feat, action_noise = self.imagine(world_model.rssm, start)  # (H+1, N, F), (H, N, A)
-            reward = world_model.reward(feat[1:])  # (H, N)
-            value = self.critic(feat[1:])  # (H, N)
-        discount = torch.full_like(reward, self.gamma)
-        returns = lambda_return(reward, value, discount, value[-1], self.lambda_)  # (H, N)
+            # float32 also under bf16 autocast, where the heads' last Linear outputs bf16: the discount, the
+            # returns, the weights and the critic's target are built from these.
+            reward = world_model.reward(feat[1:]).float()  # (H, N)
+            value = self.critic(feat[1:]).float()  # (H, N)
+        discount = torch.full_like(reward, self.gamma, dtype=torch.float32)  # (H, N)
+        returns = lambda_return(reward, value, discount, value[-1], self.lambda_)  # (H, N), float32
         # Later steps of a rollout count less, as they would in the real discounted return.
-        weight = torch.cumprod(torch.cat([torch.ones_like(discount[:1]), discount[:-1]]), 0).detach()
+        weight = torch.cumprod(torch.cat([torch.ones_like(discount[:1]), discount[:-1]]), 0).detach()  # (H, N)
         actor_loss = -(weight * returns).mean()
         metrics = {}
         if self.actor_entropy > 0:
@@ -228,7 +254,8 @@ class ActorCritic(nn.Module):
             entropy = self.actor.sample_entropy(feat[:-1].detach(), action_noise)  # (H, N)
             actor_loss = actor_loss - self.actor_entropy * (weight * entropy).mean()
             metrics["actor/entropy"] = entropy.detach().mean()
-        value_pred = self.critic(feat[:-1].detach())  # (H, N): v(s_t) for the state each return starts from
+        # (H, N): v(s_t) for the state each return starts from, float32 as its target is
+        value_pred = self.critic(feat[:-1].detach()).float()
         critic_loss = 0.5 * (weight * (value_pred - returns.detach()) ** 2).mean()
         with torch.no_grad():
             # Share of start states whose eval action is pinned at the bound: near 1 is the constant-action

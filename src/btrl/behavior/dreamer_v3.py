@@ -354,7 +354,8 @@ class DreamerV3Behavior(nn.Module):
         replay = start.detach()
         start = replay.reshape(-1)  # (N, ...) with N = B·T
         feat, action, reward, value = self._rollout(world_model, start)  # (H+1,N,F) (H,N,A) (H,N) (H+1,N)
-        discount = torch.full_like(reward, self.gamma)
+        # float32 under any autocast (reward and value are float32 from _rollout): bf16 makes γ = 0.997 0.99609375.
+        discount = torch.full_like(reward, self.gamma, dtype=torch.float32)  # (H, N)
         returns = lambda_return(reward, value[1:], discount, value[-1], self.lambda_)  # (H, N), for feat[:-1]
         # Later steps of a rollout count less, as in the discounted return (2023 traj['weight']).
         weight = torch.cumprod(torch.cat([torch.ones_like(discount[:1]), discount[:-1]]), 0)
@@ -407,7 +408,8 @@ class DreamerV3Behavior(nn.Module):
             raise ValueError(f"replay_reward must be (B, T) = {(batch, length)} with T >= 2, got {tuple(reward.shape)}")
         boot = imagined.reshape(batch, length).t()  # (T, B), time-major like the imagination
         real = reward.detach().float().t()[1:]  # (T-1, B): reward[t] is paid on arriving at t
-        targets = lambda_return(real, boot[1:], torch.full_like(real, self.gamma), boot[-1], self.lambda_)
+        targets = lambda_return(real, boot[1:], torch.full_like(real, self.gamma, dtype=torch.float32), boot[-1],
+                                self.lambda_)  # (T-1, B)
         states = replay.feat.transpose(0, 1)[:-1]  # (T-1, B, F): the states each target starts from
         logits = self.critic.logits(states)
         with torch.no_grad():
@@ -421,8 +423,9 @@ class DreamerV3Behavior(nn.Module):
         # Here, not after the optimizer step: only the Trainer steps optimizers and it has no per-module
         # post-step hook, so the EMA mixes in the critic as it was before this update — a lag of one update
         # at a time constant of 1 / slow_critic_rate (50) updates.
-        for slow, fast in zip(self.slow_critic.parameters(), self.critic.parameters()):
-            slow.lerp_(fast.detach(), self.slow_critic_rate)
+        # One _foreach kernel over all tensors (on CUDA a launch or two instead of two per parameter).
+        torch._foreach_lerp_(list(self.slow_critic.parameters()), [p.detach() for p in self.critic.parameters()],
+                             self.slow_critic_rate)
 
     @torch.no_grad()
     def _metrics(self, start: RSSMState, returns: Tensor, reward: Tensor, value: Tensor, entropy: Tensor,

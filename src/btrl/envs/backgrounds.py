@@ -7,10 +7,13 @@ them into disjoint train and eval sets, and decodes one video on demand into squ
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
+import sys
 import warnings
 from collections import OrderedDict
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -103,20 +106,80 @@ def _folder(folder: str | os.PathLike) -> Path:
     return path.resolve()
 
 
+def _skip_reason(folder: Path) -> str | None:
+    """Why a folder below a background root is not searched, or None. Footage never lives in these, and a
+    parent folder given as the source would otherwise feed the agent its own eval videos or a package's clips."""
+    if folder.name.startswith("."):
+        return "hidden folder"
+    if folder.name == "site-packages" or (folder / "pyvenv.cfg").is_file():
+        return "virtual environment"
+    if (folder / ".hydra").is_dir() or ((folder / "checkpoints").is_dir() and (folder / "metrics.jsonl").is_file()):
+        return "run directory"
+    return None
+
+
+def _walk(path: Path) -> tuple[list[tuple[Path, list[str]]], dict[str, str]]:
+    """(folder, its file names) for `path` and each folder below it that is searched, and the skipped folders
+    (relative path -> why). The root itself is always searched: naming it was the user's choice."""
+    found, skipped = [], {}
+    for dirpath, dirnames, filenames in os.walk(path):
+        keep = []
+        for name in sorted(dirnames):
+            why = _skip_reason(Path(dirpath, name))
+            if why is None:
+                keep.append(name)
+            else:
+                skipped[Path(dirpath, name).relative_to(path).as_posix()] = why
+        dirnames[:] = keep  # os.walk descends only into what is left
+        found.append((Path(dirpath), sorted(filenames)))
+    return found, skipped
+
+
 def _video_files(path: Path) -> list[Path]:
-    return sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in VIDEO_EXTENSIONS)
+    return sorted(Path(folder, f) for folder, files in _walk(path)[0] for f in files
+                  if Path(f).suffix.lower() in VIDEO_EXTENSIONS and Path(folder, f).is_file())
 
 
 def _frame_folders(path: Path) -> dict[str, list[Path]]:
-    """Every folder below `path` (itself included) that directly holds images, with its images by name."""
+    """Every searched folder below `path` (itself included) that directly holds images, with its images by name."""
     out = {}
-    for dirpath, dirnames, filenames in os.walk(path):
-        dirnames.sort()
-        images = sorted(f for f in filenames if Path(f).suffix.lower() in IMAGE_EXTENSIONS)
+    for folder, files in _walk(path)[0]:
+        images = [f for f in files if Path(f).suffix.lower() in IMAGE_EXTENSIONS]
         if images:
-            rel = Path(dirpath).relative_to(path).as_posix()
-            out[rel] = [Path(dirpath, f) for f in images]
+            out[folder.relative_to(path).as_posix()] = [Path(folder, f) for f in images]
     return out
+
+
+def _listing(items: dict[str, int], limit: int = 4) -> str:
+    shown = [f"{name} ({n})" for name, n in list(items.items())[:limit]]
+    return ", ".join(shown + ([f"{len(items) - limit} more"] if len(items) > limit else []))
+
+
+def describe_folder_source(source: Source, root: Path, kind: str) -> str:
+    """One line: how many videos of each split a folder gave, from which of its folders, and what was skipped."""
+    splits = {split: sum(source.split_of[i] == split for i in source.ids) for split in SPLITS}
+    origins: dict[str, int] = {}
+    for video_id in source.ids:  # ids are paths relative to the root: the first folder is where one came from
+        top = video_id.split("/", 1)[0] if "/" in video_id else "."
+        origins[top] = origins.get(top, 0) + 1
+    line = (f"background {source.name}: {len(source.ids)} {kind} ("
+            + ", ".join(f"{n} {split}" for split, n in splits.items()) + f") from {_listing(origins)}")
+    by_reason: dict[str, list[str]] = {}
+    for folder, why in _walk(root)[1].items():
+        by_reason.setdefault(why, []).append(folder)
+    plural = {"hidden folder": "hidden folders", "virtual environment": "virtual environments",
+              "run directory": "run directories"}
+    skipped = [f"{len(folders)} {why if len(folders) == 1 else plural[why]} ({', '.join(sorted(folders)[:3])}"
+               f"{', ...' if len(folders) > 3 else ''})" for why, folders in sorted(by_reason.items())]
+    return line + (f"; not searched: {'; '.join(skipped)}" if skipped else "")
+
+
+def _announce(source: Source, root: Path, kind: str) -> None:
+    # Once per folder (sources are cached), from the main process: spawned vector-env workers make it again.
+    import multiprocessing
+
+    if multiprocessing.parent_process() is None:
+        print(f"btrl: {describe_folder_source(source, root, kind)}", file=sys.stderr, flush=True)
 
 
 def _decode(path: Path, size: int, max_frames: int) -> np.ndarray:
@@ -134,16 +197,33 @@ def _decode(path: Path, size: int, max_frames: int) -> np.ndarray:
     return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
 
 
+@contextlib.contextmanager
+def _decoder_log_silenced() -> Iterator[None]:
+    """Nothing reaches file descriptor 2 inside: FFmpeg (through OpenCV) prints `moov atom not found` and the
+    like straight to it, before btrl's own one-line reason for the same file. Its log level is fixed when
+    OpenCV first loads FFmpeg, so only the descriptor can be silenced for just the probe."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def _probe_video(path: Path) -> str | None:
     """Why the video cannot be used, or None when OpenCV opens it and decodes a first frame."""
-    capture = cv2.VideoCapture(str(path))
-    try:
-        if not capture.isOpened():
-            return "no decoder opens it"
-        ok, _ = capture.read()
-        return None if ok else "it has no decodable frame (< 1 frame)"
-    finally:
-        capture.release()
+    with _decoder_log_silenced():
+        capture = cv2.VideoCapture(str(path))
+        try:
+            if not capture.isOpened():
+                return "no decoder opens it"
+            ok, _ = capture.read()
+            return None if ok else "it has no decodable frame (< 1 frame)"
+        finally:
+            capture.release()
 
 
 class VideoFiles(Source):
@@ -161,6 +241,7 @@ class VideoFiles(Source):
         problems = {i: why for i in self.ids if (why := _probe_video(self._files[i]))}
         self._keep_usable(problems, "video files")
         self.split_of = assign_splits(self.ids)
+        _announce(self, self.root, "video files")
 
     def read(self, video_id: str, size: int, max_frames: int) -> np.ndarray:
         return _decode(self._files[video_id], size, max_frames)
@@ -183,10 +264,12 @@ class FrameFolders(Source):
             raise ConfigError(f"background folder {self.name!r} holds no frame folders (folders of "
                               f"{', '.join(IMAGE_EXTENSIONS)} images) and no video files")
         self.ids = sorted(self._folders)
-        problems = {i: f"no readable frame (< 1 frame; {self._folders[i][0].name} does not decode)"
-                    for i in self.ids if cv2.imread(str(self._folders[i][0])) is None}
+        with _decoder_log_silenced():  # libpng / libjpeg complain on fd 2 about a corrupt first image
+            problems = {i: f"no readable frame (< 1 frame; {self._folders[i][0].name} does not decode)"
+                        for i in self.ids if cv2.imread(str(self._folders[i][0])) is None}
         self._keep_usable(problems, "frame folders")
         self.split_of = assign_splits(self.ids)
+        _announce(self, self.root, "frame folders")
 
     def read(self, video_id: str, size: int, max_frames: int) -> np.ndarray:
         frames = []

@@ -19,6 +19,68 @@ _ALIASES = {"cup_catch": ("ball_in_cup", "catch")}
 BACKGROUND_GEOMS = ("floor", "ground")
 
 
+EGL_CUDA_DEVICE_NV = 0x323A  # EGL_NV_device_cuda's attribute: an EGL device's CUDA ordinal
+
+
+def egl_cuda_ordinals() -> list[int] | None:
+    """The CUDA ordinal of each EGL device, in EGL's order (-1: none, e.g. Mesa's software device); None where
+    EGL or its NV extension cannot be asked. Plain ctypes: loading PyOpenGL's EGL here would fix its platform."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("EGL")
+    if name is None:
+        return None
+    try:
+        egl = ctypes.CDLL(name)
+        egl.eglGetProcAddress.restype, egl.eglGetProcAddress.argtypes = ctypes.c_void_p, [ctypes.c_char_p]
+        query_address = egl.eglGetProcAddress(b"eglQueryDevicesEXT")
+        attrib_address = egl.eglGetProcAddress(b"eglQueryDeviceAttribEXT")
+        if not query_address or not attrib_address:
+            return None
+        query = ctypes.CFUNCTYPE(ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_void_p),
+                                 ctypes.POINTER(ctypes.c_int))(query_address)
+        attrib = ctypes.CFUNCTYPE(ctypes.c_uint, ctypes.c_void_p, ctypes.c_int,
+                                  ctypes.POINTER(ctypes.c_ssize_t))(attrib_address)
+        devices, count = (ctypes.c_void_p * 32)(), ctypes.c_int(0)
+        if not query(32, devices, ctypes.byref(count)):
+            return None
+        ordinals = []
+        for i in range(count.value):
+            value = ctypes.c_ssize_t(-1)
+            ordinals.append(int(value.value) if attrib(devices[i], EGL_CUDA_DEVICE_NV, ctypes.byref(value)) else -1)
+        egl.eglGetError()  # clears the BAD_ATTRIBUTE a non-NVIDIA device leaves, which dm_control would read
+        return ordinals
+    except (OSError, AttributeError):
+        return None
+
+
+def egl_device_id(cuda_index: int, ordinals: list[int] | None) -> int | None:
+    """The EGL device that renders on CUDA device `cuda_index`: the one EGL names with that CUDA ordinal (EGL's
+    order need not be CUDA's: it differs on some multi-GPU nodes); `cuda_index` itself where EGL cannot be asked;
+    None where EGL lists no such device (dm_control then takes the first device that works)."""
+    if ordinals is None:
+        return cuda_index
+    return ordinals.index(cuda_index) if cuda_index in ordinals else None
+
+
+def render_on_gpu(cuda_index: int | None, environ: dict | None = None,
+                  ordinals: list[int] | None = None) -> str | None:
+    """Make MuJoCo's EGL render on the training GPU: set MUJOCO_EGL_DEVICE_ID when unset (a value given stands).
+
+    cuda_index: the training device's CUDA ordinal (as this process sees it, after CUDA_VISIBLE_DEVICES), None
+    on a CPU. Must run before dm_control is imported: its EGL display is made then. Returns the value in effect.
+    """
+    environ = os.environ if environ is None else environ
+    if cuda_index is None or environ.get("MUJOCO_GL", "egl") != "egl":
+        return environ.get("MUJOCO_EGL_DEVICE_ID")
+    if "MUJOCO_EGL_DEVICE_ID" not in environ:
+        device_id = egl_device_id(cuda_index, egl_cuda_ordinals() if ordinals is None else ordinals)
+        if device_id is not None:
+            environ["MUJOCO_EGL_DEVICE_ID"] = str(device_id)
+    return environ.get("MUJOCO_EGL_DEVICE_ID")
+
+
 def _suite_tasks() -> dict[str, tuple[str, str]]:
     from dm_control import suite
 

@@ -29,12 +29,16 @@ class NaturalBackground(gymnasium.Wrapper):
     """Replaces the background of `env`'s observations by frames of a video drawn per episode from `split`.
 
     The video advances one frame per agent step and loops; its start frame is drawn with the video.
-    info["video"] is the video's id, info["frame"] the frame index shown.
+    info["video"] is the video's id, info["frame"] the frame index shown. With `clean_obs_in_info` (off by
+    default, so a vector env does not ship a second frame every step) info["clean_obs"] is the render before
+    compositing: the same physics on the clean background, e.g. for a policy that acts on clean frames while
+    the natural ones are recorded (benchmarks/bench_repr.py --policy-run).
     """
 
     def __init__(self, env: DMCEnv, source: Source, split: str = "train", mask: str = "segmentation",
-                 grayscale: bool = False, cache_mb: float = 512, seed: int = 0):
+                 grayscale: bool = False, cache_mb: float = 512, seed: int = 0, clean_obs_in_info: bool = False):
         super().__init__(env)
+        self.clean_obs_in_info = clean_obs_in_info
         if mask not in MASKS:
             raise ValueError(f"unknown mask {mask!r}")
         self.source = source
@@ -57,6 +61,8 @@ class NaturalBackground(gymnasium.Wrapper):
         frame = self.frames[self.frame_index]  # (H, W, C), C = 1 broadcasts when grayscale
         self._last_obs = np.where(background[..., None], frame, obs)
         info["video"], info["frame"] = self.video, self.frame_index
+        if self.clean_obs_in_info:
+            info["clean_obs"] = obs  # (H, W, 3) uint8: the render, a fresh array each step
         return self._last_obs, info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

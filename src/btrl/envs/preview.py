@@ -54,7 +54,7 @@ def grid(tasks: tuple[str, ...], size: int, frames: int, gap: int, seed: int, sc
 def main(argv: list[str] | None = None) -> None:
     """Write the preview grid to --out."""
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--out", type=Path, default=Path("figures/observations.png"))
+    parser.add_argument("--out", type=Path, default=Path("docs/figures/observations.png"))
     parser.add_argument("--size", type=int, default=64, help="render size of each observation")
     parser.add_argument("--tasks", nargs="+", default=list(TASKS))
     parser.add_argument("--frames", type=int, default=3, help="frames per column group")

@@ -1,0 +1,197 @@
+"""benchmarks/bench_repr.py's curves (--probe-at), policy datasets (--policy-run) and default action controls, and
+btrl.analysis.representation's curve figure and control-relative table, at --quick sizes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cli import ROOT, cli_env, train
+from btrl.analysis.representation import curves, plot_curves, summarize, table
+from btrl.envs import list_videos, make_env
+
+
+def bench_repr(tmp_path: Path, *args: str, out: str = "repr.json") -> dict:
+    """`bench_repr.py --quick` on cartpole with natural backgrounds, caches and outputs in tmp_path; its results."""
+    proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
+                           "--backgrounds", "builtin", "--cache", str(tmp_path / "data"), "--out",
+                           str(tmp_path / out), "--figure", str(tmp_path / "repr.png"), "--jobs", "1", *args],
+                          cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return {"rows": json.loads((tmp_path / out).read_text())["rows"], "stdout": proc.stdout}
+
+
+def _state(rows: list[dict], variant: str, updates: int, data: str = "random") -> dict:
+    (row,) = [r for r in rows if (r["variant"], r["target"], r["updates"], r.get("data")) ==
+              (variant, "state", updates, data)]
+    return row
+
+
+# ------------------------------------------------------------------------------------------------- the env
+def test_the_natural_obs_is_the_clean_render_outside_the_background_mask():
+    env = make_env("cartpole_swingup", background="builtin", episode_length=20, seed=3)
+    plain = make_env("cartpole_swingup", background="builtin", episode_length=20, seed=3)
+    env.clean_obs_in_info = True
+    try:
+        for action in (None, 1.0, -1.0, -1.0):
+            if action is None:
+                (obs, info), other = env.reset(seed=3), plain.reset(seed=3)[0]
+            else:
+                obs, _, _, _, info = env.step(np.full(1, action))
+                other = plain.step(np.full(1, action))[0]
+            np.testing.assert_array_equal(obs, other)  # the observation itself is unchanged by the option
+            background = env.unwrapped.background_mask  # (H, W) bool, of this render
+            clean = info["clean_obs"]
+            assert clean.shape == obs.shape == (64, 64, 3) and clean.dtype == np.uint8
+            assert 0 < background.mean() < 1
+            np.testing.assert_array_equal(obs[~background], clean[~background])  # the agent's pixels
+            assert (obs[background] != clean[background]).any()  # the footage behind it
+        assert "clean_obs" not in plain.reset(seed=3)[1]  # off by default: vector envs ship one frame a step
+    finally:
+        env.close()
+        plain.close()
+
+
+# ------------------------------------------------------------------------------------------------ the figure
+def _synthetic_rows() -> list[dict]:
+    rows = []
+    levels = {"none": (0.0, 0.1), "btrl": (0.1, 0.4), "oracle_w10": (0.3, 0.7)}
+    for data, shift in (("random", 0.0), ("policy:best", 0.1)):
+        for variant, (first, last) in levels.items():
+            for seed in (0, 1):
+                for updates, r2 in ((500, first), (2000, last)):
+                    rows.append({"variant": variant, "task": "cartpole_swingup", "background": "builtin",
+                                 "seed": seed, "target": "state", "updates": updates, "data": data,
+                                 "r2_mean": r2 + shift + 0.02 * seed, "final_loss": 1.0})
+        for window, r2 in ((15, 0.2), (50, 0.25)):
+            rows.append({"variant": f"actions@{window}", "task": "cartpole_swingup", "background": "builtin",
+                         "seed": 0, "target": "state", "updates": 0, "data": data, "r2_mean": r2 + shift,
+                         "final_loss": 0.0})
+    return rows
+
+
+def test_plot_curves_draws_one_line_per_variant_and_dataset(tmp_path):
+    rows = _synthetic_rows()
+    drawn = plot_curves(rows, tmp_path / "curves.png", "cartpole_swingup", "builtin")
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
+    assert drawn == {"random": ["none", "btrl", "oracle_w10"], "policy:best": ["none", "btrl", "oracle_w10"]}
+    lines = curves(rows, "cartpole_swingup", "builtin")
+    # mean over the two seeds, min-max band, one point per update count; the controls are no curve
+    np.testing.assert_allclose(lines["random"]["btrl"], [(500, 0.11, 0.10, 0.12), (2000, 0.41, 0.40, 0.42)])
+    assert lines["policy:best"]["oracle_w10"][-1][1] == pytest.approx(0.81)
+    with pytest.raises(ValueError, match="no probe rows"):
+        plot_curves(rows, tmp_path / "none.png", "cheetah_run", "builtin")
+
+
+def test_the_table_keeps_datasets_apart_and_reads_each_against_the_best_action_control():
+    rows = [r for r in _synthetic_rows() if r["updates"] in (0, 2000)]
+    # the two datasets are never averaged together
+    means = {(s["variant"], s["data"]): s["mean"] for s in summarize(rows) if s["target"] == "state"}
+    assert means["btrl", "random"] == pytest.approx(0.41) and means["btrl", "policy:best"] == pytest.approx(0.51)
+    text = table(rows, against_controls=True)
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines()[2:]}
+    assert set(lines) == {"none", "btrl", "oracle_w10", "actions@15", "actions@50", "none (policy:best)",
+                          "btrl (policy:best)", "oracle_w10 (policy:best)", "actions@15 (policy:best)",
+                          "actions@50 (policy:best)"}
+    # btrl 0.40 / 0.42 over the seeds against actions@50's 0.25 (the best control of its dataset): +0.16 (+0.15–+0.17)
+    assert lines["btrl"].endswith("| – | +0.16 (+0.15–+0.17) |")
+    assert lines["btrl (policy:best)"].endswith("| – | +0.16 (+0.15–+0.17) |")  # 0.51 against 0.35
+    assert lines["actions@50"].endswith("| – | – |")
+    assert "best actions@W" not in table(rows)  # the docs' table, unchanged without the option
+
+
+# ---------------------------------------------------------------------------------------------- the benchmark
+def test_action_controls_are_on_by_default_for_every_task(tmp_path):
+    proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--report-only", "--tasks",
+                           "cartpole_swingup", "cheetah_run", "--variants", "none", "--cache", str(tmp_path / "data"),
+                           "--out", str(tmp_path / "repr.json"), "--figure", str(tmp_path / "repr.png")],
+                          cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads((tmp_path / "repr.json").read_text())["rows"]
+    assert {(r["variant"], r["task"], r["background"], r["target"], r["data"]) for r in rows} == {
+        (f"actions@{w}", t, b, g, "random") for w in (15, 50) for t in ("cartpole_swingup", "cheetah_run")
+        for b in ("none", "builtin") for g in ("state", "reward")}
+    assert all(np.isfinite(r["r2_mean"]) for r in rows)
+    assert "state R² natural − best actions@W" in proc.stdout
+
+
+@pytest.mark.slow
+def test_probe_at_two_counts_probes_one_run_twice_and_matches_a_run_of_the_first_count(tmp_path):
+    curve = bench_repr(tmp_path, "--variants", "none", "--probe-at", "2", "4", "--controls")
+    rows = curve["rows"]
+    assert {(r["updates"], r["run_updates"], r["data"]) for r in rows} == {(2, 4, "random"), (4, 4, "random")}
+    assert {r["target"] for r in rows if r["updates"] == 2} == {r["target"] for r in rows if r["updates"] == 4}
+    early, late = _state(rows, "none", 2), _state(rows, "none", 4)
+    # a second probe of a further-trained model, not a copy of the first
+    assert early["r2"] != late["r2"] and early["final_loss"] != late["final_loss"]
+    assert late["train_seconds"] > early["train_seconds"]
+    assert (tmp_path / "repr_curves_cartpole_swingup_builtin.png").stat().st_size > 10_000
+    # The first 2 updates of the curve's run are those of a 2-update run: its point is that run's model.
+    point = bench_repr(tmp_path, "--variants", "none", "--updates", "2", "--controls", out="point.json")["rows"]
+    assert _state(point, "none", 2)["r2"] == pytest.approx(early["r2"], abs=1e-6)
+    assert _state(point, "none", 2)["run_updates"] == 2
+
+
+@pytest.fixture(scope="module")
+def cartpole_run(tmp_path_factory):
+    """A smoke run on natural cartpole through the real CLI: the policy of the policy dataset."""
+    run_dir = tmp_path_factory.mktemp("policy") / "smoke_policy"
+    train("experiment=smoke", "objective=cvrl", "task=cartpole_swingup", f"hydra.run.dir={run_dir}")
+    return run_dir
+
+
+@pytest.mark.slow
+def test_policy_dataset_is_the_runs_actor_on_clean_frames_recorded_natural(cartpole_run, tmp_path):
+    from btrl.replay import EpisodeReplay
+    from btrl.restore import restore_run
+
+    result = bench_repr(tmp_path, "--variants", "none", "--policy-run", str(cartpole_run), "--controls", "15")
+    rows = result["rows"]
+    assert {r["data"] for r in rows} == {"random", "policy:smoke_policy"}
+    for data in ("random", "policy:smoke_policy"):  # every probe and the control, on each dataset
+        assert {r["target"] for r in rows if r["data"] == data and r["variant"] == "none"} >= {
+            "state", "reward", "state@15", "background"}
+        assert [r for r in rows if (r["data"], r["variant"], r["target"]) == (data, "actions@15", "state")]
+    assert "| none (policy:smoke_policy) | cartpole_swingup |" in result["stdout"]
+    folders = sorted(p.name for p in (tmp_path / "data").iterdir() if p.is_dir())
+    random_dir, policy_dir = folders  # the policy's cache is its own folder, named by the run and its checkpoint
+    assert policy_dir.startswith(random_dir + "_policy-smoke_policy-step400-")
+    policy = json.loads((tmp_path / "data" / policy_dir / "policy.json").read_text())
+    assert policy["run"] == str(cartpole_run.resolve()) and policy["env_step"] == 400
+
+    replay = EpisodeReplay(tmp_path / "data" / policy_dir / "probe_train", capacity_frames=10**9)
+    replay.load()
+    episodes = replay.episodes()
+    assert len(episodes) == 4 and not (tmp_path / "data" / policy_dir / "wm").exists()
+    random_replay = EpisodeReplay(tmp_path / "data" / random_dir / "probe_train", capacity_frames=10**9)
+    random_replay.load()
+    assert not np.allclose(random_replay.episodes()[0]["action"], episodes[0]["action"])
+    # Replay episode 0 with the run's actor on the clean frames: the same actions, and the recorded frames are the
+    # natural ones of the same physics (the agent's pixels clean, the footage of a training video behind them).
+    agent = restore_run(cartpole_run).agent
+    env = make_env("cartpole_swingup", background="builtin", split="train", seed=50_000, episode_length=60)
+    env.clean_obs_in_info = True
+    episode, differs = episodes[0], []
+    try:
+        with torch.random.fork_rng():
+            torch.manual_seed(50_000)
+            obs, info = env.reset(seed=50_000)
+            state = agent.initial_state(1, "cpu")
+            for t in range(1, len(episode["action"])):
+                np.testing.assert_array_equal(episode["obs"][t - 1], obs)
+                assert str(episode["video"][t - 1]) in list_videos("builtin", "train")
+                action, state = agent.act(torch.as_tensor(info["clean_obs"])[None], state, explore=False)
+                np.testing.assert_allclose(episode["action"][t], action[0].numpy(), atol=1e-6)
+                with torch.random.fork_rng():  # what it would have done on the natural frame, off the record
+                    on_natural, _ = agent.act(torch.as_tensor(obs)[None], state, explore=False)
+                differs.append(not np.allclose(on_natural[0].numpy(), episode["action"][t], atol=1e-6))
+                obs, _, _, _, info = env.step(episode["action"][t])
+    finally:
+        env.close()
+    assert any(differs)  # the actor on the natural frames would have acted otherwise
