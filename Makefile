@@ -4,10 +4,13 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 TORCH_VERSION ?= 2.13.0
+# The CUDA build of that version for a GPU machine (PyTorch's wheel index; cu126 for older drivers).
+TORCH_CUDA ?= cu128
+TORCH_INDEX ?= https://download.pytorch.org/whl/$(TORCH_CUDA)
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install system-deps test test-fast lint train preview bench bench-cpu bench-env bench-model bench-update bench-repr learn-check clean
+.PHONY: install system-deps test test-fast lint train preview figures bench bench-cpu bench-env bench-model bench-update bench-repr learn-check gpu-check clean
 
 install: system-deps $(VENV)/.installed
 
@@ -20,13 +23,19 @@ system-deps:
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq --no-install-recommends libegl1 libopengl0 libgl1-mesa-dri; \
 	fi
 
-# torch first, pinned to the local CPU build, so the package's range is already met and pip fetches no CUDA wheel.
+# torch first, pinned to the tested version, so the package's range is already met and pip fetches nothing more:
+# the local CPU build where there is no GPU; where nvidia-smi sees one, the same version's CUDA build (also in
+# place of a CPU build already in the venv), and a clear stop if torch still cannot use the GPU.
 $(VENV)/.installed: setup.cfg pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
-	@if ! $(PY) -c "import torch" 2>/dev/null; then \
-	  if command -v nvidia-smi >/dev/null 2>&1; then $(PIP) install -q torch; \
-	  else $(PIP) install -q torch==$(TORCH_VERSION); fi; fi
+	@if nvidia-smi -L >/dev/null 2>&1; then \
+	  if ! $(PY) -c "import torch, sys; sys.exit(torch.version.cuda is None)" 2>/dev/null; then \
+	    $(PIP) install -q --force-reinstall torch==$(TORCH_VERSION) --index-url $(TORCH_INDEX); fi; \
+	  $(PY) -c "import torch, sys; sys.exit(not torch.cuda.is_available())" || { echo "make install: nvidia-smi \
+	sees a GPU but torch $$($(PY) -c 'import torch; print(torch.__version__)') cannot use it (is the driver older than \
+	$(TORCH_CUDA) needs?); try: make install TORCH_CUDA=cu126" >&2; exit 1; }; \
+	elif ! $(PY) -c "import torch" 2>/dev/null; then $(PIP) install -q torch==$(TORCH_VERSION); fi
 	$(PIP) install -q -e ".[dev,notebooks,cluster,wandb,analysis]"
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
 	touch $@
@@ -51,7 +60,13 @@ train:
 	$(VENV)/bin/btrl-train $(ARGS)
 
 preview:
-	$(VENV)/bin/btrl-preview --out figures/observations.png
+	$(VENV)/bin/btrl-preview --out docs/figures/observations.png
+
+# Every results table in README.md and docs/*.md and every figure they show, from results/ (FIGURES=<dir>
+# draws the figures elsewhere; `btrl-report --check` only compares the tables).
+FIGURES ?= docs/figures
+figures:
+	$(VENV)/bin/btrl-report --figures $(FIGURES)
 
 bench: 
 	$(PY) benchmarks/bench_all.py
@@ -59,6 +74,11 @@ bench:
 # The experiment=cpu update (1 and 2 threads) and the phase split of a real 10k-step run (README, benchmarks).
 bench-cpu:
 	$(PY) benchmarks/bench_all.py --parts cpu_update run_cpu --repeats 5
+
+# What a GPU owner needs, in one run (<= 6 min on an H100): results/gpu_check.json. DRY=1: tiny sizes on the CPU
+# (<= 3 min), saved to a temporary file.
+gpu-check:
+	$(PY) benchmarks/gpu_check.py $(if $(DRY),--dry)
 
 bench-env:
 	$(PY) benchmarks/bench_env.py

@@ -1,15 +1,14 @@
-"""Shared by the benchmark scripts: timing with repeats, a printed table, rows merged into results.json."""
+"""Shared by the benchmark scripts: timing with repeats, a printed table, rows merged into results/speed.json."""
 
 from __future__ import annotations
 
-import json
 import statistics
 import sys
 import time
 from pathlib import Path
 from collections.abc import Callable
 
-RESULTS = Path(__file__).resolve().parent / "results.json"
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "speed.json"
 # A benchmark measures the checkout it lives in: this checkout's src goes first on sys.path (spawned workers
 # inherit sys.path), ahead of an editable install or a PYTHONPATH that names another checkout — a long run
 # started from a frozen worktree must not pick up main's code as main moves on.
@@ -59,10 +58,20 @@ def print_table(rows: list[dict]) -> None:
 
 
 def save_rows(rows: list[dict], path: Path = RESULTS) -> None:
-    """Merge rows into results.json by name (newer rows replace older ones of the same name)."""
-    existing = json.loads(path.read_text()) if path.exists() else []
-    names = {r["name"] for r in rows}
-    merged = [r for r in existing if r["name"] not in names] + rows
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(merged, indent=2) + "\n")
-    tmp.replace(path)
+    """Merge rows into the speed study's file by name (newer rows replace older ones of the same name)."""
+    from btrl.analysis import results
+
+    results.merge_rows(path.stem, rows, key=lambda r: r["name"], directory=path.parent,
+                       header={"schema": "results/README.md#speedjson", "machine": machine()})
+
+
+def machine() -> str:
+    """The CPU's model name and the torch threads: what a speed row depends on."""
+    import torch
+
+    name = "unknown CPU"
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        name = next((line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
+                     if line.startswith("model name")), name)
+    return f"{name}, {torch.get_num_threads()} torch threads"

@@ -67,7 +67,7 @@ def make_update(model: torch.nn.Module, data: dict[str, torch.Tensor]) -> Callab
 
 def run(sizes: tuple[str, ...] = ("dreamer_v1", "small"), batch: int = 50, length: int = 50, image: int = 64,
         action_dim: int = 6, repeats: int = 3, warmup: int = 1, threads: int = 2) -> list[dict]:
-    """Time one update per (size, objective); returns rows for results.json."""
+    """Time one update per (size, objective); returns rows for results/speed.json."""
     torch.set_num_threads(threads)
     data = fake_batch(batch, length, image, action_dim)
     rows = []
@@ -99,7 +99,7 @@ if __name__ == "__main__":
     parser.add_argument("--batch", type=int, default=50)
     parser.add_argument("--length", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--no-save", action="store_true", help="print only; leave results.json alone")
+    parser.add_argument("--no-save", action="store_true", help="print only; leave results/speed.json alone")
     args = parser.parse_args()
     result = run(tuple(args.sizes), args.batch, args.length, repeats=args.repeats)
     print_table(result)

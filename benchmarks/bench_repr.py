@@ -14,18 +14,34 @@ one torch thread each). A variant with `state_supervision=W` is an oracle: a lin
 regresses the state with weight W beside the world-model loss, which bounds what this model and budget can
 read through the pixels (split_state_supervision).
 
-Writes benchmarks/repr_results.json (one row per variant x task x background x seed x probe target) and
-figures/representation.png.
+Merges its rows (one per variant x task x background x seed x probe target, with the update count) into
+results/representation.json and draws this call's rows in runs/bench_repr/representation.png; `make figures`
+draws the docs' figure from every row.
 
   python benchmarks/bench_repr.py                      # the default grid (README table)
   python benchmarks/bench_repr.py --quick              # tiny grid, seconds (used by the tests)
   python benchmarks/bench_repr.py --variants dreamer "btrl_prior:objective=btrl,objective.target=prior"
   python benchmarks/bench_repr.py --variants "oracle_w10:objective=none,state_supervision=10"   # the ceiling
-  python benchmarks/bench_repr.py --append ...         # add rows to the existing results file
-  python benchmarks/bench_repr.py --report-only --append --controls 15 50   # + the action-history controls
+  python benchmarks/bench_repr.py --report-only         # the report from the runs already done
+  python benchmarks/bench_repr.py --probe-at 500 1000 2000 5000   # curves: one run to 5000, probed at each
+  python benchmarks/bench_repr.py --policy-run runs/cpu_best_s0   # + probe sets that run's actor plays
 
-`--controls W ...` adds, per task x background, the state probe's model-free control `actions@W`: a ridge
-probe from the last W actions alone (btrl.analysis.probes.action_control), seconds on the cached datasets.
+Curves (`--probe-at N ...`): each variant x seed is trained once, to the largest N, and the same world model is
+probed after each listed update count (rows carry `updates`; `run_updates` is the run's length). Its first N
+updates are those of a run of N updates (same seed, same batches), so a curve's point replaces a point run's
+row of the same count. Figure per task x background: <figure>_curves_<task>_<background>.png (plot_curves).
+
+Probe datasets (`data` in the rows): `random`, the held random actions above, and with `--policy-run RUN_DIR`
+(a trained run of the task, e.g. experiment=cpu_best) `policy:<run name>`: probe-train and probe-test episodes
+in which that run's actor (its evaluation policy) acts on the *clean* frames of the same physics while the
+episodes record the natural frames (info["clean_obs"] of btrl.envs.natural), so the probes also see the states a
+competent policy visits (swing-up, balance). The world model always trains on the random `wm` episodes; each
+run is probed on every dataset. A policy dataset's cache folder names the run and its checkpoint's env step.
+
+`--controls W ...` (default 15 50) adds, per task x background x dataset, the state probe's model-free control
+`actions@W`: a ridge probe from the last W actions alone (btrl.analysis.probes.action_control), seconds on the
+cached datasets; the printed table reads every state R² against the best of them (`--controls` alone: none).
+`--reward-scales 1 100` runs every variant at each reward-loss scale (`<label>_r100`: model.reward_scale=100).
 """
 
 from __future__ import annotations
@@ -36,6 +52,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -44,21 +61,45 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402,F401  (this checkout's src first on sys.path, also for the spawned workers)
 import numpy as np  # noqa: E402
 
+from btrl.analysis import results  # noqa: E402
+from btrl.analysis.representation import coverage, curves, plot, plot_curves, table  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "repr_results.json"
-FIGURE = ROOT / "figures" / "representation.png"
+FIGURE = ROOT / "runs" / "bench_repr" / "representation.png"  # this call's rows; the docs' figure: btrl-report
 CONF = ROOT / "conf"
 DEFAULT_VARIANTS = ("dreamer", "cvrl", "btrl")
-DIVERGED_LOSS = 1e8  # mean world-model loss of the last 20 updates above this (or non-finite): diverged
+DEFAULT_CONTROLS = (15, 50)
 
 
-def _run_key(item: dict | tuple) -> tuple:
-    """What identifies one training run, from a result row or a job tuple."""
-    if isinstance(item, dict):
-        return (item["variant"], tuple(item["overrides"]), item["task"], item["background"], item["seed"],
-                item["updates"])
-    label, overrides, task, background, seed, _, args = item
-    return (label, tuple(overrides), task, background, seed, args.updates)
+def REPR_KEY(row: dict) -> tuple:
+    """What identifies a probe row in the results file."""
+    return (row["variant"], row["task"], row["background"], row["seed"], row["target"], row.get("updates"),
+            row.get("data", "random"))
+
+
+def _probe_key(row: dict) -> tuple:
+    """What identifies one probe of one training run (a row of the partial file)."""
+    return (row["variant"], tuple(row["overrides"]), row["task"], row["background"], row["seed"],
+            row.get("run_updates", row["updates"]), row["updates"], row.get("data", "random"))
+
+
+def _job_keys(job: tuple) -> set[tuple]:
+    """The probes a job makes: one per update count in its probe_at and probe dataset."""
+    label, overrides, task, background, seed, _, probe_sets, args = job
+    return {(label, tuple(overrides), task, background, seed, max(args.probe_at), n, data)
+            for n in args.probe_at for data, _ in probe_sets}
+
+
+def with_reward_scales(variants: list[tuple[str, list[str]]], scales: list[float]) -> list[tuple[str, list[str]]]:
+    """Every variant at every reward-loss scale: scale 1 as given, scale S as `<label>_r<S>` + model.reward_scale=S."""
+    out = []
+    for label, overrides in variants:
+        for scale in scales:
+            if scale == 1:
+                out.append((label, overrides))
+            else:
+                out.append((f"{label}_r{scale:g}", [*overrides, f"model.reward_scale={scale:g}"]))
+    return out
 
 
 def parse_variant(spec: str) -> tuple[str, list[str]]:
@@ -102,36 +143,104 @@ def compose(overrides: list[str]):
 
 # --------------------------------------------------------------------------------------------- datasets
 def dataset_dir(cache: Path, task: str, background: str, args: argparse.Namespace) -> Path:
+    """The random-action dataset of a task x background: `wm`, `probe_train`, `probe_test`."""
     return cache / f"{task}_{background}_ep{args.episode_length}_{args.wm_episodes}x{args.probe_episodes}"
 
 
+def policy_of(run_dir: str | Path) -> dict:
+    """What a probe dataset of `run_dir`'s actor is keyed by: its run name, task, env settings, checkpoint."""
+    import hashlib
+
+    from btrl.callbacks import load_checkpoint
+    from btrl.restore import run_config
+
+    run_dir = Path(run_dir).resolve()
+    cfg = run_config(run_dir)
+    checkpoint = load_checkpoint(run_dir)
+    if checkpoint is None:
+        raise SystemExit(f"bench_repr: error: --policy-run {run_dir} has no readable checkpoint")
+    env_step = int(checkpoint["counters"]["env_step"])
+    digest = hashlib.sha1(f"{run_dir}|{env_step}".encode()).hexdigest()[:8]
+    return {"run": str(run_dir), "name": run_dir.name, "data": f"policy:{run_dir.name}", "env_step": env_step,
+            "task": str(cfg.task.name), "trained_background": str(cfg.background.source),
+            "size": int(cfg.env.size), "action_repeat": int(cfg.env.action_repeat),
+            "key": f"policy-{run_dir.name}-step{env_step}-{digest}"}
+
+
+def policy_dir(cache: Path, task: str, background: str, args: argparse.Namespace, policy: dict) -> Path:
+    """A policy dataset (`probe_train`, `probe_test`): the random dataset's key + the run and its checkpoint."""
+    return cache / f"{dataset_dir(cache, task, background, args).name}_{policy['key']}"
+
+
+def collect_policy_episodes(env, n: int, seed: int, agent, actor_obs: str | None) -> list[dict]:
+    """`n` episodes of the run's actor (its evaluation policy); episode i resets with and seeds torch by seed + i,
+    so a set is the same on every call. actor_obs: the info key of the frames the actor sees (None: the obs)."""
+    import torch
+
+    from btrl.probe import collect_episodes
+
+    episodes = []
+    for i in range(n):
+        with torch.random.fork_rng():
+            torch.manual_seed(seed + i)
+            episodes += collect_episodes(env, 1, "actor", seed + i, agent, actor_obs=actor_obs)
+    return episodes
+
+
 def build_dataset(job: tuple) -> str:
-    """Collect (once) the world-model, probe-train and probe-test episodes of one task x background."""
+    """Collect (once) the world-model, probe-train and probe-test episodes of one task x background; with a
+    policy, only the probe sets, played by that run's actor on the clean frames."""
+    import torch
+
     from btrl.envs import make_env
     from btrl.probe import collect_episodes
     from btrl.replay import EpisodeReplay
 
-    task, background, directory, args = job
+    task, background, directory, args, policy = job
     directory = Path(directory)
     if (directory / "done").exists():
         return str(directory)
+    torch.set_num_threads(1)
     start = time.perf_counter()
     kwargs = dict(task=task, background=background, episode_length=args.episode_length, size=64,
                   action_repeat=2, mask="segmentation" if background != "none" else "none")
     sets = {"wm": ("train", args.wm_episodes, 0), "probe_train": ("train", args.probe_episodes, 50_000),
             "probe_test": ("eval", args.probe_episodes, 60_000)}
+    agent = None
+    if policy is not None:
+        from btrl.restore import restore_run
+
+        del sets["wm"]  # the world model trains on the random dataset's episodes
+        restored = restore_run(policy["run"])
+        if restored.env_step != policy["env_step"]:  # a run still training wrote a newer checkpoint meanwhile
+            raise RuntimeError(f"{policy['run']}: checkpoint at env step {restored.env_step}, not "
+                               f"{policy['env_step']}; run the benchmark again")
+        agent = restored.agent
+    returns = {}
     for name, (split, n, seed) in sets.items():
         env = make_env(split=split, seed=seed, **kwargs)
+        natural = background != "none"
+        if natural:
+            env.clean_obs_in_info = True  # the actor sees the clean render, the episode keeps the natural one
         try:
             replay = EpisodeReplay(directory / name, capacity_frames=10**9)
             if replay.total_episodes:  # a half-written set from an interrupted run: start it over
                 for path in (directory / name).glob("*.npz"):
                     path.unlink()
                 replay = EpisodeReplay(directory / name, capacity_frames=10**9)
-            for episode in collect_episodes(env, n, "held", seed=seed):
+            if agent is None:
+                episodes = collect_episodes(env, n, "held", seed=seed)
+            else:
+                episodes = collect_policy_episodes(env, n, seed, agent, "clean_obs" if natural else None)
+            for episode in episodes:
                 replay.add_episode(episode)
+            returns[name] = [float(ep["reward"].sum()) for ep in episodes]
         finally:
             env.close()
+    if policy is not None:
+        (directory / "policy.json").write_text(json.dumps({**policy, "returns": returns}, indent=1) + "\n")
+        print(f"  {policy['data']} on {task} {background}: episode returns "
+              + ", ".join(f"{name} {np.mean(r):.1f}" for name, r in returns.items()), flush=True)
     (directory / "done").write_text(f"{time.perf_counter() - start:.1f} s\n")
     return str(directory)
 
@@ -146,11 +255,14 @@ def load_set(directory: Path, name: str) -> list[dict]:
 
 # ------------------------------------------------------------------------------------------- one run
 def train_world_model(world_model, replay, updates: int, batch: int, length: int, lr: float, eps: float,
-                      clip: float, precision: str, seed: int, state_supervision: float = 0.0) -> list[float]:
+                      clip: float, precision: str, seed: int, state_supervision: float = 0.0,
+                      on_update: Callable[[int, list[float]], None] | None = None) -> list[float]:
     """Offline world-model training on `replay` as the Trainer does it; returns the model loss per update.
 
     state_supervision > 0: the oracle (split_state_supervision); its head's MSE on the state, standardised
     with the replay's statistics, is added with that weight and its head is trained with the model.
+    on_update(n, losses): called after update n (1-based), e.g. to probe the model there; it must leave the
+    model's weights and the RNGs the training draws from alone.
     """
     import torch
 
@@ -181,11 +293,23 @@ def train_world_model(world_model, replay, updates: int, batch: int, length: int
         if torch.isfinite(loss):
             optimizer.step()
         losses.append(float(loss.detach()))
+        if on_update is not None:
+            on_update(len(losses), losses)
     return losses
 
 
+def _row(label: str, overrides: list[str], task: str, background: str, seed: int, data: str, target: str,
+         r: dict, **extra) -> dict:
+    """One row of results/representation.json from a probe's result `r`."""
+    return {"variant": label, "overrides": overrides, "task": task, "background": background, "seed": seed,
+            "data": data, "target": target, "feature": r["feature"], "r2_mean": r["r2_mean"], "r2": r["r2"],
+            "skipped": r["skipped"], "alpha": r["alpha"], "target_std": r["target_std"], "n_train": r["n_train"],
+            "n_test": r["n_test"], **extra, **({"r2_by_video": r["r2_by_group"]} if "r2_by_group" in r else {})}
+
+
 def run_one(job: tuple) -> list[dict]:
-    """Train one variant on one dataset with one seed, probe it; rows of repr_results.json."""
+    """Train one variant on one dataset with one seed to the largest of args.probe_at, probing it on every probe
+    dataset after each count there; rows of results/representation.json."""
     import torch
     from hydra.utils import instantiate
 
@@ -194,7 +318,7 @@ def run_one(job: tuple) -> list[dict]:
     from btrl.precision import resolve_precision
     from btrl.replay import EpisodeReplay
 
-    label, overrides, task, background, seed, directory, args = job
+    label, overrides, task, background, seed, directory, probe_sets, args = job
     torch.set_num_threads(1)
     directory = Path(directory)
     state_supervision, hydra_overrides = split_state_supervision(overrides)
@@ -209,33 +333,40 @@ def run_one(job: tuple) -> list[dict]:
     torch.manual_seed(seed)
     world_model = instantiate(cfg.model)(obs_shape=(3, 64, 64), action_dim=action_dim,
                                          objective=instantiate(cfg.objective))
-    start = time.perf_counter()
-    losses = train_world_model(world_model, replay, args.updates, batch, length, cfg.agent.model_lr,
-                               cfg.agent.adam_eps, cfg.agent.grad_clip,
-                               resolve_precision(cfg.trainer.precision, torch.device("cpu")), seed,
-                               state_supervision)
-    train_seconds = time.perf_counter() - start
     backgrounds = None if background == "none" else (get_source(background), "train", "eval", 64, 512)
-    start = time.perf_counter()
-    results = probe_world_model(world_model, load_set(directory, "probe_train"), load_set(directory, "probe_test"),
-                                (1, 15), backgrounds)
-    probe_seconds = time.perf_counter() - start
-    rows = []
-    for target, r in results.items():
-        rows.append({"variant": label, "overrides": overrides, "task": task, "background": background,
-                     "seed": seed, "target": target, "feature": r["feature"], "r2_mean": r["r2_mean"],
-                     "r2": r["r2"], "skipped": r["skipped"], "alpha": r["alpha"],
-                     "target_std": r["target_std"], "n_train": r["n_train"], "n_test": r["n_test"],
-                     "updates": args.updates, "final_loss": float(np.mean(losses[-20:])),
-                     "train_seconds": train_seconds, "probe_seconds": probe_seconds,
-                     **({"r2_by_video": r["r2_by_group"]} if "r2_by_group" in r else {})})
-    print(f"  {label:<14} {task:<17} {background:<8} seed {seed}: "
-          + "  ".join(f"{r['target']} {r['r2_mean']:.2f}" for r in rows if r["r2_mean"] is not None)
-          + f"  ({train_seconds:.0f} s train)", flush=True)
+    sets = {data: (load_set(Path(d), "probe_train"), load_set(Path(d), "probe_test")) for data, d in probe_sets}
+    counts, run_updates = set(args.probe_at), max(args.probe_at)
+    rows: list[dict] = []
+    clock = {"start": time.perf_counter(), "probing": 0.0}
+
+    def probe(n: int, losses: list[float]) -> None:
+        if n not in counts:
+            return
+        start = time.perf_counter()
+        train_seconds = start - clock["start"] - clock["probing"]
+        # On a forked torch RNG, and the replay samples from its own generator: the updates after a probe are those
+        # of an unprobed run, so a curve's point at n is the model of an n-update run.
+        with torch.random.fork_rng():
+            results = {data: probe_world_model(world_model, train, test, (1, 15), backgrounds)
+                       for data, (train, test) in sets.items()}
+        probe_seconds = time.perf_counter() - start
+        clock["probing"] += probe_seconds
+        for data, by_target in results.items():
+            for target, r in by_target.items():
+                rows.append(_row(label, overrides, task, background, seed, data, target, r, updates=n,
+                                 run_updates=run_updates, final_loss=float(np.mean(losses[-20:])),
+                                 train_seconds=train_seconds, probe_seconds=probe_seconds / len(results)))
+            print(f"  {label:<14} {task:<17} {background:<8} seed {seed} {data} @ {n}: "
+                  + "  ".join(f"{target} {r['r2_mean']:.2f}" for target, r in by_target.items()
+                              if r["r2_mean"] is not None) + f"  ({train_seconds:.0f} s train)", flush=True)
+
+    train_world_model(world_model, replay, run_updates, batch, length, cfg.agent.model_lr, cfg.agent.adam_eps,
+                      cfg.agent.grad_clip, resolve_precision(cfg.trainer.precision, torch.device("cpu")), seed,
+                      state_supervision, on_update=probe)
     return rows
 
 
-def control_rows(task: str, background: str, directory: Path, windows: list[int]) -> list[dict]:
+def control_rows(task: str, background: str, directory: Path, windows: list[int], data: str = "random") -> list[dict]:
     """Rows of the action-history controls (variant `actions@W`, targets state and reward) on one dataset."""
     from btrl.analysis.probes import action_control
 
@@ -244,172 +375,112 @@ def control_rows(task: str, background: str, directory: Path, windows: list[int]
     for window in windows:
         for target in ("state", "reward"):
             r = action_control(train, test, window, target)
-            rows.append({"variant": f"actions@{window}", "overrides": [], "task": task, "background": background,
-                         "seed": 0, "target": target, "feature": r["feature"], "r2_mean": r["r2_mean"],
-                         "r2": r["r2"], "skipped": r["skipped"], "alpha": r["alpha"],
-                         "target_std": r["target_std"], "n_train": r["n_train"], "n_test": r["n_test"],
-                         "updates": 0, "final_loss": 0.0, "train_seconds": 0.0, "probe_seconds": 0.0})
-            print(f"  actions@{window:<6} {task:<17} {background:<8}: {target} {r['r2_mean']:.2f}", flush=True)
+            rows.append(_row(f"actions@{window}", [], task, background, 0, data, target, r, updates=0,
+                             run_updates=0, final_loss=0.0, train_seconds=0.0, probe_seconds=0.0))
+            print(f"  actions@{window:<6} {task:<17} {background:<8} {data}: {target} {r['r2_mean']:.2f}", flush=True)
     return rows
 
 
-# ----------------------------------------------------------------------------------------- reporting
-def summarize(rows: list[dict]) -> list[dict]:
-    """Mean, min and max of r2_mean over seeds, per variant x task x background x target."""
-    groups: dict[tuple, list[float]] = {}
-    for r in rows:
-        if r["r2_mean"] is not None:
-            groups.setdefault((r["variant"], r["task"], r["background"], r["target"]), []).append(r["r2_mean"])
-    return [{"variant": v, "task": t, "background": b, "target": g, "mean": float(np.mean(x)),
-             "min": float(np.min(x)), "max": float(np.max(x)), "seeds": len(x)}
-            for (v, t, b, g), x in sorted(groups.items())]
-
-
-def table(rows: list[dict]) -> str:
-    """Markdown table: per variant x task, state R² (posterior, prior k=15) clean / natural, the natural state
-    R² on other episodes of the training videos (state_seen), reward R², and leakage."""
-    summary = {(s["variant"], s["task"], s["background"], s["target"]): s for s in summarize(rows)}
-    variants = list(dict.fromkeys(r["variant"] for r in rows))
-    tasks = list(dict.fromkeys(r["task"] for r in rows))
-    natural = [b for b in dict.fromkeys(r["background"] for r in rows) if b != "none"]
-
-    def cell(v, t, b, g):
-        s = summary.get((v, t, b, g))
-        return "–" if s is None else f"{s['mean']:.2f} ({s['min']:.2f}–{s['max']:.2f})"
-
-    def diverged(v, t, b):
-        # A run whose world-model loss overflowed or blew up (its probes then read a broken latent).
-        runs = {(r["seed"], r["final_loss"]) for r in rows if (r["variant"], r["task"], r["background"]) == (v, t, b)}
-        return f"{sum(1 for _, loss in runs if not loss < DIVERGED_LOSS)}/{len(runs)}" if runs else "–"
-
-    lines = ["| variant | task | state R² clean | state R² natural | state R² natural, training videos "
-             "| state@15 R² clean | state@15 R² natural "
-             "| reward R² clean | reward R² natural | leakage R² (background) | diverged runs clean, natural |",
-             "|" + "---|" * 11]
-    for t in tasks:
-        for v in variants:
-            if not any(key[:2] == (v, t) for key in summary):  # a variant run on other tasks only
-                continue
-            nat = natural[0] if natural else "builtin"
-            lines.append(f"| {v} | {t} | {cell(v, t, 'none', 'state')} | {cell(v, t, nat, 'state')} | "
-                         f"{cell(v, t, nat, 'state_seen')} | "
-                         f"{cell(v, t, 'none', 'state@15')} | {cell(v, t, nat, 'state@15')} | "
-                         f"{cell(v, t, 'none', 'reward')} | {cell(v, t, nat, 'reward')} | "
-                         f"{cell(v, t, nat, 'background')} | {diverged(v, t, 'none')}, {diverged(v, t, nat)} |")
-    return "\n".join(lines)
-
-
-def coverage(rows: list[dict]) -> str:
-    """Per task x background: the test targets' per-dim std (mean over dims), so a reader sees the spread."""
-    seen = {}
-    for r in rows:
-        if r["target"] in ("state", "reward"):
-            seen[(r["task"], r["background"], r["target"])] = (np.mean(r["target_std"]), np.min(r["target_std"]),
-                                                               r["n_train"], r["n_test"])
-    lines = ["| task | background | target | test std (mean over dims) | smallest dim std | train / test frames |",
-             "|---|---|---|---|---|---|"]
-    for (t, b, g), (mean, low, n_train, n_test) in sorted(seen.items()):
-        lines.append(f"| {t} | {b} | {g} | {mean:.3f} | {low:.3f} | {n_train} / {n_test} |")
-    return "\n".join(lines)
-
-
-def plot(rows: list[dict], path: Path) -> None:
-    """State R² (posterior, prior k=15) clean vs natural per variant, and background leakage beside it."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    summary = {(s["variant"], s["task"], s["background"], s["target"]): s for s in summarize(rows)}
-    # The model-free controls are reference lines on the state panels, not bars.
-    controls = list(dict.fromkeys(r["variant"] for r in rows if r["variant"].startswith("actions@")))
-    variants = [v for v in dict.fromkeys(r["variant"] for r in rows) if v not in controls]
-    tasks = list(dict.fromkeys(r["task"] for r in rows))
-    backgrounds = sorted(dict.fromkeys(r["background"] for r in rows), key=lambda b: b != "none")  # clean first
-    panels = [("state", "state R² (posterior)"), ("state@15", "state R² (prior, 15 steps open-loop)"),
-              ("background", "background leakage R²")]
-    fig, axes = plt.subplots(len(tasks), 3, figsize=(13, 3.2 * len(tasks)), squeeze=False)
-    x = np.arange(len(variants))
-    for i, task in enumerate(tasks):
-        for j, (target, title) in enumerate(panels):
-            ax = axes[i, j]
-            shown = [b for b in backgrounds if target != "background" or b != "none"]
-            width = 0.8 / max(1, len(shown))
-            for k, b in enumerate(shown):
-                stats = [summary.get((v, task, b, target)) for v in variants]
-                mean = [s["mean"] if s else np.nan for s in stats]
-                err = np.array([[s["mean"] - s["min"], s["max"] - s["mean"]] if s else [0, 0] for s in stats]).T
-                label = "clean" if b == "none" else f"natural ({b})"
-                ax.bar(x + (k - (len(shown) - 1) / 2) * width, mean, width, yerr=err, capsize=3, label=label,
-                       color="tab:blue" if b == "none" else "tab:orange")
-            if target.startswith("state"):
-                for style, control in zip(("--", ":", "-."), controls):
-                    level = summary.get((control, task, "none", "state"))
-                    if level:
-                        ax.axhline(level["mean"], color="tab:gray", ls=style, lw=1.2,
-                                   label=f"{control}: last {control.split('@')[1]} actions, no model")
-            ax.set_xticks(x, variants, rotation=40, ha="right", fontsize=8)
-            ax.axhline(0, color="k", lw=0.5)
-            low = min([s["min"] for (v, t, b, g), s in summary.items() if t == task and g == target] + [0])
-            ax.set_ylim(min(-0.2, low - 0.05), 1.0)
-            ax.set_title(f"{task}: {title}", fontsize=9)
-            if i == 0 and j < 2:
-                ax.legend(fontsize=7)
-    fig.suptitle("Linear probes of the frozen latent state (bars: mean over seeds, whiskers: min-max)", fontsize=10)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-
-
-def main(argv: list[str] | None = None) -> None:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS),
                         help="objective names or 'label:override,...' (Hydra overrides on experiment=cpu)")
+    parser.add_argument("--reward-scales", nargs="+", type=float, default=[1.0],
+                        help="every variant at each model.reward_scale; scale S labels it <label>_r<S> (default 1)")
     parser.add_argument("--tasks", nargs="+", default=["cartpole_swingup", "cheetah_run"])
     parser.add_argument("--backgrounds", nargs="+", default=["none", "builtin"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
-    parser.add_argument("--updates", type=int, default=500)
+    parser.add_argument("--updates", type=int, default=None,
+                        help="world-model updates per run (default 500; 3 with --quick)")
+    parser.add_argument("--probe-at", nargs="+", type=int, default=None, metavar="N",
+                        help="curves: train each run to the largest N and probe it after each N (default: "
+                             "--updates alone)")
+    parser.add_argument("--policy-run", nargs="+", type=Path, default=[], metavar="RUN_DIR",
+                        help="trained runs (one per task at most) whose actor, on the clean frames, plays extra "
+                             "probe datasets `policy:<run name>` beside the random one")
     parser.add_argument("--wm-episodes", type=int, default=20)
     parser.add_argument("--probe-episodes", type=int, default=6)
     parser.add_argument("--episode-length", type=int, default=1000, help="env steps per episode")
     parser.add_argument("--model-overrides", nargs="*", default=[], help="extra overrides for every variant")
     parser.add_argument("--jobs", type=int, default=2, help="processes, one torch thread each")
     parser.add_argument("--cache", type=Path, default=ROOT / "runs" / "repr_data")
-    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--out", type=Path, default=results.results_dir() / "representation.json",
+                        help="the study's results file (rows are merged into it)")
     parser.add_argument("--figure", type=Path, default=FIGURE)
-    parser.add_argument("--append", action="store_true", help="keep the rows of --out not recomputed now")
     parser.add_argument("--report-only", action="store_true",
-                        help="write the report from the runs already in <out>.partial.jsonl; train nothing")
-    parser.add_argument("--controls", nargs="*", type=int, default=[],
-                        help="action-history windows W: add the model-free control rows actions@W")
+                        help="write the report from the runs already in the partial file; train nothing")
+    parser.add_argument("--controls", nargs="*", type=int, default=list(DEFAULT_CONTROLS),
+                        help="action-history windows W: the model-free control rows actions@W (default 15 50; "
+                             "--controls alone: none)")
     parser.add_argument("--quick", action="store_true", help="tiny model and dataset, a few updates (tests)")
     args = parser.parse_args(argv)
     if args.quick:
-        args.updates, args.wm_episodes, args.probe_episodes, args.episode_length = 3, 2, 4, 60
+        args.wm_episodes, args.probe_episodes, args.episode_length = 2, 4, 60
         args.seeds = args.seeds[:1]
+    if args.updates is None:
+        args.updates = 3 if args.quick else 500
+    if args.probe_at is None:
+        args.probe_at = [args.updates]
+    if min(args.probe_at) < 1:
+        parser.error(f"--probe-at counts must be >= 1, got {args.probe_at}")
+    args.probe_at = sorted(set(args.probe_at))
+    args.updates = max(args.probe_at)
+    return args
+
+
+def policies_by_task(args: argparse.Namespace) -> dict[str, dict]:
+    """--policy-run's runs by task, checked against the grid (task in --tasks, the dataset's frame size and
+    action repeat)."""
+    out: dict[str, dict] = {}
+    for run_dir in args.policy_run:
+        policy = policy_of(run_dir)
+        if policy["task"] not in args.tasks:
+            raise SystemExit(f"bench_repr: error: --policy-run {run_dir} is a {policy['task']} run; --tasks has "
+                             f"{' '.join(args.tasks)}")
+        if policy["task"] in out:
+            raise SystemExit(f"bench_repr: error: two --policy-run runs of {policy['task']}")
+        if (policy["size"], policy["action_repeat"]) != (64, 2):
+            raise SystemExit(f"bench_repr: error: --policy-run {run_dir} plays {policy['size']} px frames at action "
+                             f"repeat {policy['action_repeat']}; the probe datasets are 64 px at action repeat 2")
+        out[policy["task"]] = policy
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     start = time.perf_counter()
     datasets = {(t, b): dataset_dir(args.cache, t, b, args) for t in args.tasks for b in args.backgrounds}
-    variants = [parse_variant(v) for v in args.variants]
+    policies = policies_by_task(args)
+    # Per task x background, the probe datasets: (data, folder), the random one first.
+    probe_sets = {(t, b): [("random", str(d))] + ([(policies[t]["data"], str(policy_dir(args.cache, t, b, args,
+                                                                                           policies[t])))]
+                                                  if t in policies else [])
+                  for (t, b), d in datasets.items()}
+    variants = with_reward_scales([parse_variant(v) for v in args.variants], args.reward_scales)
     for _, overrides in variants:
         compose(split_state_supervision(overrides)[1])  # a bad override fails here, before anything runs
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, args.jobs), maxtasksperchild=1) as pool:
-        print(f"datasets ({len(datasets)}) in {args.cache}", flush=True)
-        pool.map(build_dataset, [(t, b, str(d), args) for (t, b), d in datasets.items()])
+        builds = [(t, b, str(d), args, None) for (t, b), d in datasets.items()]
+        builds += [(t, b, folder, args, policies[t]) for (t, b), sets in probe_sets.items() for _, folder in sets[1:]]
+        print(f"datasets ({len(builds)}) in {args.cache}", flush=True)
+        pool.map(build_dataset, builds)
         data_seconds = time.perf_counter() - start
-        jobs = [(label, overrides, t, b, s, str(datasets[t, b]), args) for t in args.tasks for b in args.backgrounds
-                for s in args.seeds for label, overrides in variants]
-        # Every finished run's rows go to <out>.partial.jsonl at once: an interrupted benchmark, run again with
-        # the same arguments, skips the runs it has (same variant, overrides, task, background, seed, updates).
-        partial = args.out.with_suffix(".partial.jsonl")
+        jobs = [(label, overrides, t, b, s, str(datasets[t, b]), probe_sets[t, b], args) for t in args.tasks
+                for b in args.backgrounds for s in args.seeds for label, overrides in variants]
+        # Every finished run's rows go to <cache>/<out stem>.partial.jsonl at once: an interrupted benchmark, run again
+        # with the same arguments, skips the runs whose every probe it has (same variant, overrides, task, background,
+        # seed, run length, update count, dataset).
+        partial = args.cache / f"{args.out.stem}.partial.jsonl"
         rows = [json.loads(line) for line in partial.read_text().splitlines()] if partial.exists() else []
-        have = {_run_key(r) for r in rows}
-        todo = [job for job in jobs if _run_key(job) not in have]
-        print(f"{len(jobs)} runs of {args.updates} updates ({len(jobs) - len(todo)} already in {partial.name})",
-              flush=True)
-        wanted = {_run_key(job) for job in jobs}
-        rows = [r for r in rows if _run_key(r) in wanted]
+        have = {_probe_key(r) for r in rows}
+        todo = [job for job in jobs if not _job_keys(job) <= have]
+        counts = " ".join(map(str, args.probe_at))
+        print(f"{len(jobs)} runs of {args.updates} updates, probed at {counts} on "
+              f"{len(probe_sets[next(iter(probe_sets))])} dataset(s) ({len(jobs) - len(todo)} already in "
+              f"{partial.name})", flush=True)
+        wanted = set().union(*(_job_keys(job) for job in jobs))
+        rows = [r for r in rows if _probe_key(r) in wanted]
         if args.report_only:  # what the partial file has, without training the rest
             todo = []
         with partial.open("a") as log:
@@ -417,33 +488,52 @@ def main(argv: list[str] | None = None) -> None:
                 log.write("".join(json.dumps(r) + "\n" for r in job_rows))
                 log.flush()
                 rows += job_rows
-    for (task, background), directory in datasets.items() if args.controls else ():
-        rows += control_rows(task, background, Path(directory), args.controls)
-    keys = {(r["variant"], r["task"], r["background"], r["seed"]) for r in rows}
-    previous = []
-    if args.append and args.out.exists():
-        previous = [r for r in json.loads(args.out.read_text())["rows"]
-                    if (r["variant"], r["task"], r["background"], r["seed"]) not in keys]
-    all_rows = previous + rows
+    for (task, background), sets in probe_sets.items() if args.controls else ():
+        for data, folder in sets:
+            rows += control_rows(task, background, Path(folder), args.controls, data)
     seconds = time.perf_counter() - start
     meta = {"seconds": seconds, "dataset_seconds": data_seconds, "jobs": args.jobs, "updates": args.updates,
-            "wm_episodes": args.wm_episodes, "probe_episodes": args.probe_episodes,
+            "probe_at": args.probe_at, "wm_episodes": args.wm_episodes, "probe_episodes": args.probe_episodes,
             "episode_length": args.episode_length, "cpu_count": os.cpu_count(),
-            "date": time.strftime("%Y-%m-%d %H:%M")}
-    if args.append and args.out.exists():  # the file's own run stays its meta; this one is listed after it
-        old = json.loads(args.out.read_text())["meta"]
-        appended = {**meta, "variants": sorted({r["variant"] for r in rows})}
-        meta = {**old, "appended": old.get("appended", []) + [appended]}
-    report = {"meta": meta, "summary": summarize(all_rows), "rows": all_rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
-    if not args.report_only:  # every run is in the report now
-        args.out.with_suffix(".partial.jsonl").unlink()
-    plot(all_rows, args.figure)
-    print(table(all_rows))
+            "date": time.strftime("%Y-%m-%d %H:%M"), "variants": sorted({r["variant"] for r in rows}),
+            "controls": list(args.controls), "policies": [_policy_meta(policies[t], probe_sets[t, b][1][1], b)
+                                                          for t, b in probe_sets if t in policies]}
+    # Merged into the study's file: rows of the same variant, task, background, seed, target, update count and
+    # dataset are replaced, every other row stays; each call's settings are listed in meta.runs.
+    header = {"schema": "results/README.md#representationjson", "meta": {"runs": []}}
+    path = results.merge_rows(args.out.stem, rows, key=REPR_KEY, directory=args.out.parent, header=header)
+    data = results.load(args.out.stem, args.out.parent)
+    data["meta"].setdefault("runs", []).append(meta)
+    results.save(args.out.stem, data, args.out.parent)
+    if not args.report_only:  # every run is in the results file now
+        partial.unlink(missing_ok=True)
+    report(rows, args)
+    print(f"\n{len(rows)} rows in {seconds / 60:.1f} min -> {path}, {args.figure}")
+
+
+def _policy_meta(policy: dict, folder: str, background: str) -> dict:
+    """A policy dataset's entry in meta.runs: the run, its checkpoint and the returns its actor played."""
+    played = json.loads((Path(folder) / "policy.json").read_text())["returns"]
+    return {"data": policy["data"], "run": policy["run"], "env_step": policy["env_step"], "task": policy["task"],
+            "background": background, "return_mean": {name: float(np.mean(r)) for name, r in played.items()}}
+
+
+def report(rows: list[dict], args: argparse.Namespace) -> None:
+    """This call's figure and tables at its last update count; the curves per task x background with several."""
+    last = [r for r in rows if r["updates"] in (0, args.updates)]
+    plot(last, args.figure)
+    if len(args.probe_at) > 1:
+        for task in args.tasks:
+            for background in args.backgrounds:
+                if not curves(rows, task, background):  # --report-only before any run finished
+                    continue
+                curve = args.figure.with_name(f"{args.figure.stem}_curves_{task}_{background}.png")
+                plot_curves(rows, curve, task, background)
+                print(f"curves: {curve}")
+    print(f"at {args.updates} updates:")
+    print(table(last, against_controls=bool(args.controls)))
     print()
-    print(coverage(all_rows))
-    print(f"\n{len(rows)} rows in {seconds / 60:.1f} min -> {args.out}, {args.figure}")
+    print(coverage(last))
 
 
 if __name__ == "__main__":

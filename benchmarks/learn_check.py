@@ -5,11 +5,14 @@ the real CLI into <out>/<objective>_<behavior>_<background>_s<seed>; with --para
 one per core) train at once, each logging to <run>.log, with --threads torch threads each (default: the caller's
 OMP_NUM_THREADS, else cores / --jobs; two checks side by side each need --threads 1). A random policy is scored once per
 task and background on the runs' eval env (>= --random-episodes episodes) and cached with its episode count
-and 95% interval in benchmarks/random_baseline.json. Prints, per objective, behaviour and background: the
-per-seed finals (mean of the last 2 evaluations), their mean, IQM and 95% bootstrap intervals over seeds, each
-against random (goal: every seed >= 3x random), and the share of evaluations on the 70-77 plateau of a constant
-saturated action. Writes <out>/learn_check.png (curves), <out>/learn_check_finals.png (finals per seed) and
-<out>/learn_check.json. Exit status 1 if any seed misses the goal.
+and 95% interval in results/random_baseline.json. Each run's last checkpoint is then replayed on 8 fresh
+episodes per evaluation policy (btrl-eval's `evaluate_run`, eval seed 20000). Prints, per objective, behaviour,
+background and evaluation policy: the per-seed finals (mean of the last 2 evaluations), their mean, IQM and 95%
+bootstrap intervals over seeds, each against random (goal: every seed >= 3x random), the share of evaluations on
+the 70-77 plateau of a constant saturated action, and each seed's fresh-episode return. Writes, in the results'
+schema (results/README.md), <out>/learn_check.json and <out>/checkpoint_evals.json, and <out>/learn_check.png
+(curves) and <out>/learn_check_finals.png; with --row NAME it merges them into results/ as that row.
+Exit status 1 if any seed misses the goal.
 
   python benchmarks/learn_check.py                                          # btrl and dreamer, seed 0, natural
   python benchmarks/learn_check.py --objectives dreamer --behaviors dreamer_v1 dreamer_v3 \\
@@ -17,6 +20,9 @@ saturated action. Writes <out>/learn_check.png (curves), <out>/learn_check_final
   python benchmarks/learn_check.py --random-only --random-episodes 100      # score and cache the baseline only
   python benchmarks/learn_check.py --no-train --out runs/lc_v3_clean ...    # score and plot existing runs
   python benchmarks/learn_check.py --experiment smoke --steps 400           # seconds: does the script work
+  python benchmarks/learn_check.py --reproduce v3_pink_kl_clean --parallel  # a past row of results/learn_check.json
+  python benchmarks/learn_check.py --experiment cpu_best --objectives dreamer --behaviors dreamer_v3 \\
+      --background none --seeds 5 6 --parallel --row v3_best_clean          # more seeds of a row, merged into results/
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import argparse
 import itertools
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -34,16 +41,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 from omegaconf import DictConfig
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+from btrl.analysis import learncheck  # noqa: E402
+from btrl.analysis.learncheck import GOAL, LAST_EVALS, PLATEAU, TASK  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-TASK, GOAL, LAST_EVALS = "cartpole_swingup", 3.0, 2
-# The return of a constant, saturated action on cartpole_swingup: where a stuck actor's evaluations land.
-PLATEAU = (70.0, 77.0)
 EVAL_TAG = "eval/return"  # what the runs' Evaluate callback logs with their own evaluation policy
 UPRIGHT_BIN = 10_000  # env steps per bin of the replay's upright share
-RANDOM_CACHE = ROOT / "benchmarks" / "random_baseline.json"
+RANDOM_CACHE = ROOT / "results" / "random_baseline.json"
+FRESH_SEED = 20_000  # eval seed of the fresh episodes; the training-time evaluations use seed + 10000
 RANDOM_SEED = 0
 
 
@@ -221,7 +229,9 @@ def random_baseline(cfg: DictConfig, episodes: int, cache: Path = RANDOM_CACHE, 
              "seconds": round(time.perf_counter() - start, 1), "returns": [round(r, 3) for r in returns]}
     table = json.loads(cache.read_text()) if cache.exists() else {}  # re-read: another check may have written
     table[key] = entry
-    cache.write_text(json.dumps(dict(sorted(table.items())), indent=1) + "\n")
+    from btrl.analysis import results
+
+    results.save(cache.stem, dict(sorted(table.items())), cache.parent)
     return entry
 
 
@@ -251,167 +261,159 @@ def replay_upright(run_dir: Path, bin_steps: int = UPRIGHT_BIN) -> list[float]:
     return [float(up[bins == b].mean()) for b in range(int(bins[-1]) + 1)]
 
 
-def run_rows(evals: pd.DataFrame, runs: list[Run], random_mean: float) -> pd.DataFrame:
-    """One row per run from its eval returns (columns run, step, return): final, plateau share, goal."""
-    rows = []
+def result_runs(runs: list[Run], row: str, seconds: dict[Path, float]) -> list[dict]:
+    """The runs as rows of results/learn_check.json: one per run and evaluation policy it logged.
+
+    `eval/return` is the run's own evaluation policy (`behavior.eval_policy`, the actor's mean unless `sample`);
+    `eval/return_<p>_policy` is an extra one (`callbacks.evaluate.extra_policies`).
+    """
+    from btrl.analysis import load_runs
+    from btrl.restore import run_config
+
+    frame = load_runs([r.dir for r in runs])
+    out = []
     for run in runs:
-        curve = evals[evals["run"] == str(run.dir)].sort_values("step")
-        if curve.empty:
+        cfg = run_config(run.dir)
+        own = str(cfg.behavior.get("eval_policy", "mean"))
+        is_eval = (frame["tag"] == EVAL_TAG) | frame["tag"].str.fullmatch(re.escape(EVAL_TAG) + r"_\w+_policy")
+        mine = frame[(frame["run"] == str(run.dir)) & is_eval]
+        if mine.empty:
             raise SystemExit(f"learn_check: no evaluations in {run.dir}")
-        values = curve["return"].to_numpy(float)
-        on_plateau = (values >= PLATEAU[0]) & (values <= PLATEAU[1])
-        final = float(values[-LAST_EVALS:].mean())
-        rows.append({"objective": run.objective, "behavior": run.behavior, "background": run.background,
-                     "seed": run.seed, "run_dir": str(run.dir), "env_steps": int(curve["step"].iat[-1]),
-                     "evals": values.round(1).tolist(), "final_return": final,
-                     "ratio_to_random": final / random_mean if random_mean > 0 else float("nan"),
-                     "plateau_share": float(on_plateau.mean()),
-                     "last_evals_on_plateau": bool(on_plateau[-LAST_EVALS:].all()),
-                     "replay_upright": [round(u, 4) for u in replay_upright(run.dir)]})
-    frame = pd.DataFrame(rows)
-    frame["passed"] = frame["ratio_to_random"] >= GOAL
-    return frame
+        for tag, curve in mine.groupby("tag", sort=True):
+            policy = own if tag == EVAL_TAG else tag.removeprefix(EVAL_TAG + "_").removesuffix("_policy")
+            curve = curve.sort_values("step").dropna(subset=["value"])
+            out.append({"row": row, "policy": policy, "objective": run.objective, "behavior": run.behavior,
+                        "background": run.background, "seed": run.seed, "env_steps": int(curve["step"].iat[-1]),
+                        "eval_steps": curve["step"].astype(int).tolist(),
+                        "evals": curve["value"].round(2).tolist(),
+                        "replay_upright": [round(u, 4) for u in replay_upright(run.dir)],
+                        "train_minutes": round(seconds.get(run.dir, 0.0) / 60, 1)})
+    return out
 
 
-def group_summary(rows: pd.DataFrame, random_mean: float, n_boot: int = 2000) -> list[dict]:
-    """Per objective, behaviour and background: finals per seed, mean, IQM, their 95% bootstrap CIs over seeds."""
-    from btrl.analysis import stratified_bootstrap_ci
+def fresh_evaluations(runs: list[Run], result_rows: list[dict], episodes: int, seed: int) -> list[dict]:
+    """Each run's last checkpoint replayed by btrl-eval on `episodes` fresh episodes (eval seed `seed`, not the
+    training-time evaluations'), once per evaluation policy: rows of results/checkpoint_evals.json.
 
-    groups = []
-    for (objective, behavior, background), group in rows.groupby(["objective", "behavior", "background"], sort=False):
-        group = group.sort_values("seed")
-        finals = group["final_return"].to_numpy(float)
-        stats = {}
-        for metric in ("mean", "iqm"):
-            point, low, high = stratified_bootstrap_ci({TASK: finals}, metric, n_boot=n_boot)
-            stats[metric] = {"return": point, "ci95": [low, high],
-                             "ratio_to_random": point / random_mean, "ratio_ci95": [low / random_mean,
-                                                                                   high / random_mean]}
-        groups.append({"objective": objective, "behavior": behavior, "background": background,
-                       "seeds": group["seed"].tolist(), "finals": finals.round(2).tolist(), **stats,
-                       "seeds_passed": int(group["passed"].sum()),
-                       # The per-seed shares (of unrounded returns) weighted by their evaluations, not the rounded
-                       # `evals`: 77.04 is off the plateau in both.
-                       "plateau_share": float(np.average(group["plateau_share"], weights=group["evals"].map(len))),
-                       "seeds_ending_on_plateau": int(group["last_evals_on_plateau"].sum()),
-                       "replay_upright": _mean_lists(group["replay_upright"])})
-    return groups
+    Four evaluation episodes (the final's two evaluations of two) are too few to carry a claim; these are the
+    numbers a seed is judged by in the docs.
+    """
+    from btrl.evaluate import evaluate_run
+
+    out = []
+    for run in runs:
+        for policy in sorted({r["policy"] for r in result_rows if r["seed"] == run.seed and r["objective"] ==
+                              run.objective and r["behavior"] == run.behavior and r["background"] == run.background}):
+            result = evaluate_run(run.dir, episodes=episodes, seed=seed, video=False,
+                                  policy=None if run.behavior == "dreamer_v1" else policy)
+            out.append({"row": result_rows[0]["row"], "run": str(run.dir.relative_to(ROOT) if run.dir.is_relative_to(
+                ROOT) else run.dir), "seed": run.seed, "policy": policy, "env_step": int(result["env_step"]),
+                "eval_seed": seed, "episodes": episodes, "returns": [round(float(x), 2) for x in result["returns"]]})
+    return out
 
 
-def _mean_lists(lists: pd.Series) -> list[float]:
-    """Element-wise mean of lists, over the longest prefix that every list has."""
-    common = min((len(x) for x in lists), default=0)
-    return [round(float(np.mean([x[i] for x in lists])), 4) for i in range(common)]
-
-
-def print_summary(groups: list[dict], random: dict[str, dict]) -> None:
+def print_summary(rows: list[dict], random: dict[str, dict], fresh: list[dict]) -> None:
     print(f"\n{TASK}: final = mean of the last {LAST_EVALS} evaluations; goal: every seed >= {GOAL:g}x random; "
           f"plateau = evaluations in [{PLATEAU[0]:g}, {PLATEAU[1]:g}]")
     for background, entry in random.items():
         print(f"random policy ({background}): {entry['mean']:.1f} (95% CI {entry['ci95'][0]:.1f}-"
               f"{entry['ci95'][1]:.1f}, {entry['episodes']} episodes) -> goal {GOAL * entry['mean']:.1f}")
-    header = (f"{'objective':10s} {'behavior':11s} {'background':10s} {'finals per seed':24s} {'mean [95% CI]':22s} "
-              f"{'IQM [95% CI]':22s} {'x random (mean)':16s} {'>= goal':7s} {'plateau':8s}")
-    print(header)
-    for g in groups:
-        mean, iqm = g["mean"], g["iqm"]
-        finals = ", ".join(f"{f:.1f}" for f in g["finals"])
-        print(f"{g['objective']:10s} {g['behavior']:11s} {g['background']:10s} {finals:24s} "
+    print(f"{'objective':10s} {'behavior':11s} {'background':10s} {'policy':7s} {'finals per seed':30s} "
+          f"{'mean [95% CI]':22s} {'IQM [95% CI]':22s} {'x random':9s} {'>= goal':7s} {'plateau':8s}")
+    for (objective, behavior, background, policy), group in learncheck.groups_of(rows).items():
+        s = learncheck.summarize(group, random[background]["mean"])
+        mean, iqm = s["mean"], s["iqm"]
+        finals = ", ".join(f"{f:.1f}" for f in s["finals"])
+        print(f"{objective:10s} {behavior:11s} {background:10s} {policy:7s} {finals:30s} "
               f"{mean['return']:6.1f} [{mean['ci95'][0]:6.1f}, {mean['ci95'][1]:6.1f}] "
               f"{iqm['return']:6.1f} [{iqm['ci95'][0]:6.1f}, {iqm['ci95'][1]:6.1f}] "
-              f"{mean['ratio_to_random']:4.2f} [{mean['ratio_ci95'][0]:.2f}, {mean['ratio_ci95'][1]:.2f}] "
-              f"{g['seeds_passed']}/{len(g['seeds']):<5d} {100 * g['plateau_share']:5.0f}%  "
-              f"({g['seeds_ending_on_plateau']} seed(s) end on it)")
-        if g["replay_upright"]:
-            print(f"{'':33s} replay within 60° of upright, per {UPRIGHT_BIN // 1000}k env steps (mean over seeds): "
-                  + " ".join(f"{u:.2f}" for u in g["replay_upright"]))
-
-
-# -------------------------------------------------------------------------------------------- figures
-def label(run: Run, runs: list[Run]) -> str:
-    """Curve label: objective, plus the behaviour when the check compares several."""
-    return f"{run.objective} + {run.behavior}" if len({r.behavior for r in runs}) > 1 else run.objective
-
-
-def plot_curves(runs: list[Run], random: dict[str, dict], path: Path, tag: str = EVAL_TAG) -> None:
-    """Mean eval return over seeds with its bootstrap band, one panel per background; random dotted, plateau grey."""
-    from btrl.analysis import load_runs, plot_returns
-
-    df = load_runs([r.dir for r in runs])
-    df["objective"] = df["run"].map({str(r.dir): label(r, runs) for r in runs})
-    fig = plot_returns(df, tag=tag)
-    axes = [ax for ax in fig.axes if ax.get_visible()]
-    # plot_returns draws one panel per (task, background), sorted; our backgrounds sort the same way.
-    for ax, background in zip(axes, sorted(random)):
-        ax.axhline(random[background]["mean"], color="black", ls=":", lw=1.2, label="random policy")
-        ax.axhspan(*PLATEAU, color="grey", alpha=0.15, lw=0, label="plateau (constant action)")
-    handles = {}
-    for ax in axes:
-        for handle, name in zip(*ax.get_legend_handles_labels()):
-            handles.setdefault(name, handle)
-    for legend in list(fig.legends):  # redraw the figure's legend with the new lines in it
-        legend.remove()
-    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncols=3, frameon=False)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-
-
-def plot_finals(groups: list[dict], random: dict[str, dict], path: Path) -> None:
-    """Per group: each seed's final (dots), the IQM with its 95% interval (bar), random and the goal (lines)."""
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(max(4.0, 1.4 * len(groups) + 1.5), 3.6), layout="constrained")
-    ax = fig.subplots()
-    for i, g in enumerate(groups):
-        low, high = g["iqm"]["ci95"]
-        ax.errorbar(i, g["iqm"]["return"], yerr=[[g["iqm"]["return"] - low], [high - g["iqm"]["return"]]],
-                    fmt="s", color="C0", capsize=4, label="IQM, 95% CI" if i == 0 else None)
-        jitter = np.linspace(-0.12, 0.12, len(g["finals"])) if len(g["finals"]) > 1 else [0.0]
-        ax.scatter(i + np.asarray(jitter), g["finals"], color="C1", s=18, zorder=3,
-                   label="seeds" if i == 0 else None)
-    for n, (background, entry) in enumerate(random.items()):
-        ax.axhline(entry["mean"], color="black", ls=":", lw=1, label=f"random ({background})" if n < 2 else None)
-        ax.axhline(GOAL * entry["mean"], color="black", ls="--", lw=1, label=f"{GOAL:g}x random" if n == 0 else None)
-    ax.axhspan(*PLATEAU, color="grey", alpha=0.15, lw=0, label="plateau")
-    ax.set_xticks(range(len(groups)), [f"{g['objective']}\n{g['behavior']}\n{g['background']}" for g in groups],
-                  fontsize=8)
-    ax.set_ylabel(f"final eval return ({TASK})")
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+              f"{mean['ratio_to_random']:4.2f}      {s['seeds_passed']}/{len(group):<5d} "
+              f"{100 * s['plateau_share']:5.0f}%  ({s['seeds_ending_on_plateau']} seed(s) end on it)")
+        goal = GOAL * random[background]["mean"]
+        for r in fresh:
+            run = next((x for x in group if x["seed"] == r["seed"]), None)
+            if run is not None and r["policy"] == policy and Path(r["run"]).name.endswith(
+                    f"{objective}_{behavior}_{background}_s{r['seed']}"):
+                returns = np.asarray(r["returns"])
+                print(f"{'':41s} seed {r['seed']}: {r['episodes']} fresh episodes at {r['env_step'] // 1000}k: "
+                      f"{returns.mean():.1f} ± {returns.std():.1f} ({'>=' if returns.mean() >= goal else '<'} goal)")
 
 
 # ---------------------------------------------------------------------------------------------- main
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog="\n".join(__doc__.splitlines()[2:]),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--objectives", nargs="+", default=["btrl", "dreamer"])
-    parser.add_argument("--behaviors", nargs="+", default=["dreamer_v1"], help="behavior= options (dreamer_v1, "
-                        "dreamer_v3)")
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
-    parser.add_argument("--background", nargs="+", default=["builtin"], choices=["builtin", "none"],
-                        help="builtin: natural videos; none: clean DMC (tells the agent's faults from the videos')")
+    parser.add_argument("--objectives", nargs="+", default=None, help="objective= options (default: btrl dreamer)")
+    parser.add_argument("--behaviors", nargs="+", default=None, help="behavior= options (dreamer_v1, dreamer_v3; "
+                        "default: dreamer_v1)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds (default: 0)")
+    parser.add_argument("--background", nargs="+", default=None, choices=["builtin", "none"],
+                        help="builtin: natural videos; none: clean DMC (tells the agent's faults from the videos'); "
+                             "default: builtin")
     parser.add_argument("--steps", type=int, default=None, help="trainer.steps (default: the experiment's)")
-    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "learn_check")
-    parser.add_argument("--experiment", default="cpu", help="experiment config (smoke: a quick dry run)")
+    parser.add_argument("--out", type=Path, default=None, help="run folder (default: runs/learn_check[/<row>])")
+    parser.add_argument("--experiment", default=None, help="experiment config (default: cpu; smoke: a dry run)")
+    parser.add_argument("--extra", nargs="*", default=None, metavar="OVERRIDE", help="more btrl-train overrides")
+    parser.add_argument("--row", default=None, metavar="NAME",
+                        help="merge the runs into results/learn_check.json as this row (and their fresh "
+                             "evaluations into results/checkpoint_evals.json)")
+    parser.add_argument("--label", default=None, help="the row's one-line description (with --row)")
+    parser.add_argument("--reproduce", default=None, metavar="ROW",
+                        help="train a row of results/learn_check.json again: its experiment, overrides, objectives, "
+                             "behaviours, backgrounds and seeds (any of those given here win)")
+    parser.add_argument("--results", type=Path, default=ROOT / "results", help="the results folder")
     parser.add_argument("--parallel", action="store_true", help="train up to --jobs runs at once, one core each")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="runs at once with --parallel "
                         "(default: the number of cores)")
     parser.add_argument("--threads", type=int, default=None, choices=range(1, 1025), metavar="N",
                         help="torch threads per run with --parallel (default: OMP_NUM_THREADS if set, else cores / "
                         "--jobs)")
+    parser.add_argument("--fresh-episodes", type=int, default=8, metavar="N",
+                        help="replay each run's last checkpoint on N fresh episodes per policy (0: skip)")
+    parser.add_argument("--fresh-seed", type=int, default=FRESH_SEED, help="eval seed of those episodes")
     parser.add_argument("--random-episodes", type=int, default=100,
                         help="random-policy episodes per background (cached; rescored only if the cache has fewer)")
-    parser.add_argument("--random-cache", type=Path, default=RANDOM_CACHE)
+    parser.add_argument("--random-cache", type=Path, default=None, help="default: <results>/random_baseline.json")
     parser.add_argument("--rescore-random", action="store_true", help="score the random policy again")
     parser.add_argument("--random-only", action="store_true", help="only score (and cache) the random baseline")
     parser.add_argument("--no-train", action="store_true", help="only score and plot existing runs in --out")
-    parser.add_argument("--eval-tag", default=EVAL_TAG, metavar="TAG",
-                        help=f"the evaluations to score (default {EVAL_TAG}; e.g. eval/return_mean_policy for "
-                             "callbacks.evaluate.extra_policies=[mean]); other tags write learn_check_<name>.*")
-    parser.add_argument("--extra", nargs="*", default=[], metavar="OVERRIDE", help="more btrl-train overrides")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.reproduce:
+        reproduce(args)
+    defaults = {"objectives": ["btrl", "dreamer"], "behaviors": ["dreamer_v1"], "seeds": [0],
+                "background": ["builtin"], "experiment": "cpu", "extra": []}
+    for key, value in defaults.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.out is None:
+        args.out = ROOT / "runs" / "learn_check" / (args.row or "")
+    args.random_cache = args.random_cache or args.results / "random_baseline.json"
+    return args
+
+
+def reproduce(args: argparse.Namespace) -> None:
+    """Fill what --reproduce ROW leaves unset from the row's entry in the results."""
+    from btrl.analysis import results
+
+    data = results.load("learn_check", args.results)
+    if args.reproduce not in data["rows"]:
+        raise SystemExit(f"learn_check: no row {args.reproduce!r} in {args.results / 'learn_check.json'}; rows: "
+                         + ", ".join(data["rows"]))
+    meta = data["rows"][args.reproduce]
+    runs = [r for r in data["runs"] if r["row"] == args.reproduce]
+    found = {"objectives": [r["objective"] for r in runs], "behaviors": [r["behavior"] for r in runs],
+             "seeds": [r["seed"] for r in runs], "background": [r["background"] for r in runs]}
+    for key, values in found.items():
+        if getattr(args, key) is None:
+            setattr(args, key, list(dict.fromkeys(values)))
+    args.experiment = args.experiment or meta["experiment"]
+    args.extra = meta["extra"] if args.extra is None else args.extra
+    args.steps = args.steps or meta.get("steps")
 
 
 def main(argv: list[str] | None = None) -> int:
+    from btrl.analysis import results
+
     args = parse_args(argv)
     random = {}
     for background in args.background:
@@ -434,26 +436,79 @@ def main(argv: list[str] | None = None) -> int:
     else:
         seconds = train(runs, args)
 
-    from btrl.analysis import eval_returns, load_runs
+    row = args.row or args.reproduce or out.name
+    rows = result_runs(runs, row, seconds)
+    fresh = fresh_evaluations(runs, rows, args.fresh_episodes, args.fresh_seed) if args.fresh_episodes else []
+    print_summary(rows, random, fresh)
+    meta = {"label": args.label or f"`experiment={args.experiment}`" + "".join(f" `{e}`" for e in args.extra),
+            "experiment": args.experiment, "extra": args.extra, "steps": args.steps, "cpu": cpu_name(),
+            "precision": precision_of(runs[0].dir), "cores": os.cpu_count()}
+    if args.reproduce and not args.label:
+        meta["label"] = results.load("learn_check", args.results)["rows"][args.reproduce]["label"]
+    header = {"schema": "results/README.md#learn_checkjson", "task": TASK, "goal_ratio": GOAL,
+              "last_evals": LAST_EVALS, "plateau": list(PLATEAU)}
+    # This check's own copy beside its runs (what --no-train rescores), in the results' schema.
+    results.save("learn_check", {**header, "rows": {row: meta}, "runs": rows}, out)
+    results.save("checkpoint_evals", {"schema": "results/README.md#checkpoint_evalsjson", "rows": fresh}, out)
+    random_mean = random[args.background[0]]["mean"]
+    learncheck.plot_curves(rows, random_mean, out / "learn_check.png", title=meta["label"])
+    learncheck.plot_finals(rows, random_mean, out / "learn_check_finals.png", title=meta["label"])
+    print(f"wrote {out / 'learn_check.png'}, {out / 'learn_check_finals.png'} and {out / 'learn_check.json'}")
+    if args.row:
+        data = results.load("learn_check", args.results) if (args.results / "learn_check.json").exists() else header
+        data = {**header, **data}
+        known = data.get("rows", {}).get(row)
+        if known is not None:  # more seeds of a row: the same settings, and the row keeps its description
+            if (known["experiment"], known["extra"], known.get("steps")) != (args.experiment, args.extra, args.steps):
+                raise SystemExit(f"learn_check: row {row!r} ran experiment={known['experiment']} with "
+                                 f"{known['extra']}, not experiment={args.experiment} with {args.extra}; "
+                                 "give another --row name")
+            meta = {**meta, **{k: v for k, v in known.items() if k in ("label", "cpu", "precision", "cores")},
+                    **({"label": args.label} if args.label else {})}
+        data["rows"] = {**data.get("rows", {}), row: meta}
+        results.save("learn_check", data, args.results)
+        key = RESULT_KEY
+        results.merge_rows("learn_check", rows, key=key, directory=args.results, list_key="runs")
+        results.merge_rows("checkpoint_evals", fresh, key=lambda r: (r["row"], r["seed"], r["policy"], r["run"],
+                                                                      r["eval_seed"]),
+                           directory=args.results, header={"schema": "results/README.md#checkpoint_evalsjson"})
+        print(f"merged row {row!r} into {args.results / 'learn_check.json'} and checkpoint_evals.json")
+    passed = all(learncheck.final(r["evals"]) >= GOAL * random[r["background"]]["mean"] for r in rows)
+    return 0 if passed else 1
 
-    evals = eval_returns(load_runs([r.dir for r in runs]), tag=args.eval_tag).dropna(subset=["return"])
-    rows = pd.concat([run_rows(evals, [r for r in runs if r.background == bg], random[bg]["mean"])
-                      for bg in args.background], ignore_index=True)
-    rows["train_seconds"] = rows["run_dir"].map({str(d): round(s, 1) for d, s in seconds.items()})
-    groups = [g for bg in args.background
-              for g in group_summary(rows[rows["background"] == bg], random[bg]["mean"])]
-    print_summary(groups, random)
-    # Scored by another tag (e.g. a dreamer_v3 run's mean policy beside its sampled one): files of their own.
-    stem = "learn_check" if args.eval_tag == EVAL_TAG else f"learn_check_{args.eval_tag.split('/')[-1]}"
-    plot_curves(runs, random, out / f"{stem}.png", tag=args.eval_tag)
-    plot_finals(groups, random, out / f"{stem}_finals.png")
-    summary = {"task": TASK, "goal_ratio": GOAL, "last_evals": LAST_EVALS, "plateau": PLATEAU,
-               "experiment": args.experiment, "steps": args.steps, "extra": args.extra, "eval_tag": args.eval_tag,
-               "random": {bg: {k: v for k, v in e.items() if k != "returns"} for bg, e in random.items()},
-               "groups": groups, "runs": rows.to_dict(orient="records")}
-    (out / f"{stem}.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"wrote {out / f'{stem}.png'}, {out / f'{stem}_finals.png'} and {out / f'{stem}.json'}")
-    return 0 if bool(rows["passed"].all()) else 1
+
+def RESULT_KEY(run: dict) -> tuple:
+    """What identifies a run in results/learn_check.json: its row, policy, groups and seed."""
+    return run["row"], run["policy"], run["objective"], run["behavior"], run["background"], run["seed"]
+
+
+def cpu_name() -> str:
+    """The CPU's model name and whether it computes bf16 (what a figure's speed and precision depend on)."""
+    import torch
+
+    from btrl.precision import native_bf16
+
+    name = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name} ({'bf16 hardware' if native_bf16(torch.device('cpu')) else 'no bf16 hardware'})"
+
+
+def precision_of(run_dir: Path) -> str:
+    """The precision a run trained in, from its run.json (written at start), else its config's setting."""
+    info = run_dir / "run.json"
+    if info.exists():
+        precision = json.loads(info.read_text()).get("precision")
+        if precision:
+            return str(precision)
+    from btrl.restore import run_config
+
+    return str(run_config(run_dir).trainer.precision)
 
 
 if __name__ == "__main__":

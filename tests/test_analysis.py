@@ -457,6 +457,50 @@ def test_aggregate_ticks_are_readable_and_bars_clear_of_the_edges(tmp_path):
         assert left < min(bars) - margin / 2 and right > max(bars) + margin / 2
 
 
+def _set_eval_returns(run_dir: Path, returns: Sequence[float]) -> None:
+    """Overwrite a fake run's eval/return values, in order (write_run adds noise of ±20)."""
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    values = iter(returns)
+    for record in records:
+        if "eval/return" in record:
+            record["eval/return"] = next(values)
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+
+
+def test_aggregate_ticks_of_a_narrow_interval_are_distinct(tmp_path):
+    # The learn check's plateau: final returns 74.70-74.78, scores 0.07470-0.07478; "%.3g" read 0.0747 thrice.
+    for seed, final in enumerate([74.70, 74.75, 74.78]):
+        _set_eval_returns(write_run(tmp_path / f"r{seed}", seed=seed, steps=[1000], eval_every=1), [final])
+    fig = plot_aggregate(load_runs(tmp_path), n_boot=200)
+    for ax in fig.axes:
+        labels = ax.xaxis.get_major_formatter().format_ticks(ax.get_xticks())
+        assert len(labels) >= 2 and len(set(labels)) == len(labels), labels
+        assert all(abs(float(label) - tick) < 0.5 * np.diff(ax.get_xticks()).min()
+                   for label, tick in zip(labels, ax.get_xticks()))  # each label is its tick, to its spacing
+
+
+def test_returns_of_runs_with_other_evaluation_schedules_show_the_steps_all_runs_reach(tmp_path):
+    write_run(tmp_path / "a", seed=0, steps=[10_000, 20_000, 30_000], eval_every=1, final=100)
+    write_run(tmp_path / "b", seed=1, steps=[7_000, 9_000, 20_000, 30_000], eval_every=1, final=100)
+    with pytest.warns(UserWarning, match="only the steps all their runs reach"):
+        fig = plot_returns(load_runs(tmp_path), n_boot=50)
+    line = fig.axes[0].get_lines()[0]
+    assert list(line.get_xdata()) == [10_000, 20_000, 30_000]  # 7k and 9k are run b's alone
+    assert line.get_label() == "btrl (n=2)"
+    # Schedules that share no step: every point, with its count per step.
+    write_run(tmp_path / "a", seed=0, steps=[1_000, 2_000], eval_every=1, final=100)
+    write_run(tmp_path / "b", seed=1, steps=[5_000, 6_000], eval_every=1, final=100)
+    line = plot_returns(load_runs(tmp_path), n_boot=50).axes[0].get_lines()[0]
+    assert list(line.get_xdata()) == [1_000, 2_000, 5_000, 6_000] and line.get_label() == "btrl (n=1 per step)"
+
+
+def test_train_returns_have_a_readable_axis_label(tmp_path):
+    write_run(tmp_path / "a")
+    fig = plot_returns(load_runs(tmp_path), tag="train/return", n_boot=50)
+    assert fig.axes[0].get_ylabel() == "training episode return"
+    assert plot_returns(load_runs(tmp_path), n_boot=50).axes[0].get_ylabel() == "eval return"
+
+
 def test_reference_without_a_matching_curve_says_so(tmp_path):
     write_run(tmp_path / "run", task="hopper_hop", background="builtin")  # no natural-background curve
     with pytest.warns(UserWarning, match=r"no published curve for hopper_hop \(builtin, up to 50,000 env steps\); "
@@ -505,3 +549,33 @@ def test_frames_have_stable_dtypes(tmp_path):
     assert df["step"].dtype == np.int64 and df["value"].dtype == np.float64
     assert str(df["seed"].dtype) == "Int64"
     assert isinstance(df, pd.DataFrame)
+
+
+def test_equal_run_counts_use_rliables_interval_estimates():
+    """Where every task has the same number of runs (rliable's score matrix), the interval is rliable's own
+    `get_interval_estimates` (percentile stratified bootstrap, seeded), not btrl's resampler."""
+    from rliable import library, metrics
+
+    scores = {"a": [0.1, 0.4, 0.35, 0.8], "b": [0.5, 0.6, 0.9, 0.2]}
+    matrix = np.array([scores["a"], scores["b"]]).T  # (runs, tasks)
+    for name, fn in (("iqm", metrics.aggregate_iqm), ("mean", metrics.aggregate_mean)):
+        np.random.seed(3)  # rliable 1.2 resamples with numpy's global generator, whatever random_state says
+        points, intervals = library.get_interval_estimates({"x": matrix}, lambda m, fn=fn: np.array([fn(m)]),
+                                                           reps=300, random_state=np.random.RandomState(3))
+        assert stratified_bootstrap_ci(scores, name, n_boot=300, seed=3) == pytest.approx(
+            (points["x"][0], intervals["x"][0, 0], intervals["x"][1, 0]))
+    x, y = {"a": [3.0, 4.0, 5.0], "b": [1.0, 2.0, 9.0]}, {"a": [1.0, 2.0], "b": [0.5, 8.0]}
+    xs, ys = np.array([x["a"], x["b"]]).T, np.array([y["a"], y["b"]]).T
+    np.random.seed(5)
+    points, intervals = library.get_interval_estimates(
+        {"xy": [xs, ys]}, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps=300,
+        random_state=np.random.RandomState(5))
+    assert probability_of_improvement(x, y, n_boot=300, seed=5) == pytest.approx(
+        (points["xy"][0], intervals["xy"][0, 0], intervals["xy"][1, 0]))
+    # Reproducible, and the caller's global numpy stream is left where it was.
+    np.random.seed(11)
+    expected = np.random.rand()
+    np.random.seed(11)
+    assert stratified_bootstrap_ci(scores, "mean", n_boot=50, seed=1) == stratified_bootstrap_ci(
+        {k: list(v) for k, v in scores.items()}, "mean", n_boot=50, seed=1)
+    assert np.random.rand() == expected

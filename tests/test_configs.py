@@ -77,7 +77,7 @@ def test_experiment_composes_and_validates(experiment):
 
 
 # Experiments that choose their behaviour learner (and set its options); every other one leaves Dreamer v1's.
-BEHAVIOR_EXPERIMENTS = {"cpu_v3": "btrl.behavior.DreamerV3Behavior", "cpu_v3_best": "btrl.behavior.DreamerV3Behavior"}
+BEHAVIOR_EXPERIMENTS = {"cpu_best": "btrl.behavior.DreamerV3Behavior"}
 
 
 @pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if e not in BEHAVIOR_EXPERIMENTS])
@@ -92,27 +92,25 @@ def test_experiment_composes_with_every_behavior(experiment):
     assert compose_cfg(f"experiment={experiment}").behavior._target_ == "btrl.behavior.ActorCritic"
 
 
-def test_cpu_v3_is_cpu_with_the_dreamer_v3_settings_it_names():
-    cfg = compose_cfg("experiment=cpu_v3")
-    assert cfg.behavior._target_ == BEHAVIOR_EXPERIMENTS["cpu_v3"]
+def test_cpu_best_is_the_learn_check_row_it_stands_for():
+    """experiment=cpu_best is the measured row: the pink-noise row of results/learn_check.json (experiment=cpu +
+    its overrides) with twice the updates on half the batch, and the objective its runs trained (Dreamer)."""
+    from btrl.analysis import results
+
+    cfg = compose_cfg("experiment=cpu_best")
+    assert cfg.behavior._target_ == BEHAVIOR_EXPERIMENTS["cpu_best"]
+    assert cfg.objective._target_.endswith("ReconstructionObjective")  # not the default BTRL
     validate(cfg)
-    by_hand = compose_cfg("experiment=cpu", "behavior=dreamer_v3", "agent.actor_lr=3e-4", "agent.critic_lr=1e-3",
-                          "behavior.gamma=0.99", "behavior.actor_mean_reg=1e-2", "behavior.eval_policy=sample",
-                          "callbacks.evaluate.extra_policies=[mean]")
+    data = results.load("learn_check")
+    pink = data["rows"]["v3_pink_kl_clean"]
+    assert {r["objective"] for r in data["runs"] if r["row"] == "v3_best_clean"} == {"dreamer"}
+    by_hand = compose_cfg(f"experiment={pink['experiment']}", "behavior=dreamer_v3", "objective=dreamer",
+                          *pink["extra"], "trainer.train_ratio=0.1", "trainer.batch_size=8")
     assert OmegaConf.to_container(cfg) == OmegaConf.to_container(by_hand)
+    assert data["rows"]["v3_best_clean"]["experiment"] == "cpu_best"  # so --reproduce trains the preset
     # Its behaviour settings do not fit Dreamer v1's learner: one line, before anything is built.
     with pytest.raises(ConfigError, match=r"behavior\.actor_mean_reg is not a setting of btrl\.behavior\.ActorCritic"):
-        validate(compose_cfg("experiment=cpu_v3", "behavior=dreamer_v1"))
-
-
-def test_cpu_v3_best_is_cpu_v3_with_the_overrides_of_its_learn_check_row():
-    cfg = compose_cfg("experiment=cpu_v3_best")
-    validate(cfg)
-    by_hand = compose_cfg("experiment=cpu_v3", "behavior.replay_value=0.3", "model.kl_balance=dreamerv3",
-                          "model.free_nats=1.0", "model.free_nats_mode=step", "agent.noise_color=1",
-                          "trainer.train_ratio=0.1", "trainer.batch_size=8")
-    assert OmegaConf.to_container(cfg) == OmegaConf.to_container(by_hand)
-    assert cfg != compose_cfg("experiment=cpu_v3")
+        validate(compose_cfg("experiment=cpu_best", "behavior=dreamer_v1"))
     # The same frames replayed per env step as experiment=cpu: twice the updates on half the batch.
     cpu = compose_cfg("experiment=cpu").trainer
     assert cfg.trainer.train_ratio * cfg.trainer.batch_size == cpu.train_ratio * cpu.batch_size

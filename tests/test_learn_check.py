@@ -9,7 +9,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from cli import cli_env, read_metrics
@@ -23,38 +22,35 @@ def test_help_says_how_to_run_the_grid():
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "learn_check.py"), "--help"],
                           capture_output=True, text=True, check=True, env=cli_env())
     for word in ("--objectives", "--behaviors", "--seeds", "--background", "--parallel", "--jobs",
-                 "--random-only", "one per core", "dreamer_v3"):
+                 "--random-only", "one per core", "dreamer_v3", "--row", "--reproduce", "--fresh-episodes"):
         assert word in proc.stdout, word
 
 
-def _runs(tmp_path, seeds=(0, 1, 2)):
-    return [learn_check.Run("dreamer", "dreamer_v3", "none", s, tmp_path) for s in seeds]
+def test_per_seed_finals_mean_iqm_and_plateau_share():
+    from btrl.analysis import iqm, learncheck, stratified_bootstrap_ci
 
-
-def test_per_seed_finals_mean_iqm_and_plateau_share(tmp_path):
-    from btrl.analysis import iqm, stratified_bootstrap_ci
-
-    runs = _runs(tmp_path)
     curves = {0: [77.04, 150, 180, 190], 1: [15, 74, 75, 76], 2: [30, 72, 200, 160]}  # 77.04: off the plateau
-    evals = pd.DataFrame([{"run": str(r.dir), "step": 5000 * (i + 1), "return": v}
-                          for r in runs for i, v in enumerate(curves[r.seed])])
-    rows = learn_check.run_rows(evals, runs, random_mean=50.0)
-    assert rows["final_return"].tolist() == [185.0, 75.5, 180.0]  # mean of the last two evaluations
-    assert rows["passed"].tolist() == [True, False, True]  # >= 3 x 50
-    assert rows["last_evals_on_plateau"].tolist() == [False, True, False]
-    assert rows["plateau_share"].tolist() == [0.0, 0.75, 0.25]
-    (group,) = learn_check.group_summary(rows, random_mean=50.0, n_boot=500)
+    runs = [{"row": "r", "policy": "sample", "objective": "dreamer", "behavior": "dreamer_v3", "background": "none",
+             "seed": seed, "eval_steps": [5000, 10000, 15000, 20000], "evals": curve}
+            for seed, curve in curves.items()]
+    assert [learncheck.final(r["evals"]) for r in runs] == [185.0, 75.5, 180.0]  # mean of the last two
+    (group,) = learncheck.groups_of(runs).values()
+    s = learncheck.summarize(group, random_mean=50.0, n_boot=500)
     finals = np.array([185.0, 75.5, 180.0])
-    assert group["finals"] == finals.tolist() and group["seeds"] == [0, 1, 2]
-    assert group["mean"]["return"] == pytest.approx(finals.mean())
-    assert group["iqm"]["return"] == pytest.approx(iqm(finals))
-    assert group["iqm"]["ci95"] == pytest.approx(list(stratified_bootstrap_ci({learn_check.TASK: finals}, "iqm",
-                                                                              n_boot=500)[1:]))
-    low, high = group["mean"]["ci95"]
+    assert s["finals"] == finals.tolist() and s["seeds"] == [0, 1, 2]
+    assert s["mean"]["return"] == pytest.approx(finals.mean())
+    assert s["iqm"]["return"] == pytest.approx(iqm(finals))
+    assert s["iqm"]["ci95"] == pytest.approx(list(stratified_bootstrap_ci({learncheck.TASK: finals}, "iqm",
+                                                                          n_boot=500)[1:]))
+    low, high = s["mean"]["ci95"]
     assert finals.min() <= low <= finals.mean() <= high <= finals.max()
-    assert group["mean"]["ratio_to_random"] == pytest.approx(finals.mean() / 50.0)
-    assert group["seeds_passed"] == 2 and group["seeds_ending_on_plateau"] == 1
-    assert group["plateau_share"] == pytest.approx(4 / 12)
+    assert s["mean"]["ratio_to_random"] == pytest.approx(finals.mean() / 50.0)
+    assert s["seeds_passed"] == 2 and s["seeds_ending_on_plateau"] == 1  # >= 3 x 50; seed 1 ends at 75, 76
+    assert s["plateau_share"] == pytest.approx(4 / 12)
+    # A run that lost an evaluation: the curve has a gap there, not a shifted step.
+    steps, values = learncheck.curve_matrix([runs[0], {**runs[1], "eval_steps": [5000, 15000, 20000],
+                                                       "evals": [15, 75, 76]}])
+    assert steps.tolist() == [5000, 10000, 15000, 20000] and np.isnan(values[1, 1]) and values[1, 2] == 75
 
 
 def test_the_replays_upright_share_per_bin_of_env_steps(tmp_path):
@@ -74,7 +70,6 @@ def test_the_replays_upright_share_per_bin_of_env_steps(tmp_path):
                                 "is_terminal": np.zeros(11, bool), "state": state})
         shares.append(learn_check.replay_upright(run_dir, bin_steps=40))
     assert shares == [[0.25, 1.0], [0.0, 0.0]]  # bins of 40 env steps: episodes 1-2, then episode 3
-    assert learn_check._mean_lists(pd.Series(shares + [[0.5]])) == [0.25]  # the prefix every run has
     assert learn_check.replay_upright(tmp_path / "no_run") == []
 
 
@@ -99,37 +94,47 @@ def test_random_baseline_is_scored_once_and_cached(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_dry_run_compares_two_behaviors(tmp_path):
-    """Two runs at once at smoke size, scored against a cached random baseline, table and figures written."""
-    out, cache = tmp_path / "lc", tmp_path / "random.json"
+def test_dry_run_merges_a_row_into_the_results_and_reproduces_it(tmp_path):
+    """Two runs at once at smoke size against a cached random baseline: the check's own files in the results'
+    schema, each run's last checkpoint on fresh episodes, the row merged into a results folder, rescored without
+    training, and `--reproduce` filling the row's settings in."""
+    out, results = tmp_path / "lc", tmp_path / "results"
     command = [sys.executable, str(ROOT / "benchmarks" / "learn_check.py"), "--experiment", "smoke", "--steps",
                "400", "--objectives", "dreamer", "--behaviors", "dreamer_v1", "dreamer_v3", "--background",
-               "none", "--parallel", "--jobs", "2", "--random-episodes", "2", "--random-cache", str(cache),
-               "--out", str(out)]
+               "none", "--parallel", "--jobs", "2", "--random-episodes", "2", "--results", str(results),
+               "--out", str(out), "--fresh-episodes", "2", "--row", "smoke_row", "--extra", "env.cache_mb=32"]
     proc = subprocess.run(command, capture_output=True, text=True, env=cli_env(), cwd=ROOT, timeout=600)
     assert proc.returncode in (0, 1), proc.stdout[-3000:] + proc.stderr[-3000:]  # 1: below the goal
-    summary = json.loads((out / "learn_check.json").read_text())
-    assert [g["behavior"] for g in summary["groups"]] == ["dreamer_v1", "dreamer_v3"]
-    assert summary["random"]["none"]["episodes"] == 2 and len(summary["runs"]) == 2
-    assert (out / "learn_check.png").stat().st_size and (out / "learn_check_finals.png").stat().st_size
-    assert "IQM" in proc.stdout and "plateau" in proc.stdout
+    assert "IQM" in proc.stdout and "plateau" in proc.stdout and "2 fresh episodes at" in proc.stdout
     assert "2 run(s), up to 2 at once" in proc.stdout
-    # --no-train scores the same runs again without training.
+    own = json.loads((out / "learn_check.json").read_text())
+    merged = json.loads((results / "learn_check.json").read_text())
+    assert merged["runs"] == own["runs"] and list(merged["rows"]) == ["smoke_row"]
+    assert merged["rows"]["smoke_row"]["extra"] == ["env.cache_mb=32"] and merged["rows"]["smoke_row"]["precision"]
+    assert [(r["behavior"], r["policy"]) for r in own["runs"]] == [("dreamer_v1", "mean"), ("dreamer_v3", "mean")]
+    for run in own["runs"]:  # the evaluations are the runs' own, at their steps
+        logged = [m for m in read_metrics(out / f"dreamer_{run['behavior']}_none_s0") if "eval/return" in m]
+        assert run["eval_steps"] == [m["step"] for m in logged]
+        assert run["evals"] == [round(m["eval/return"], 2) for m in logged]
+    fresh = json.loads((results / "checkpoint_evals.json").read_text())["rows"]
+    assert [(r["seed"], r["episodes"], r["eval_seed"], len(r["returns"])) for r in fresh] == [(0, 2, 20000, 2)] * 2
+    assert (out / "learn_check.png").stat().st_size and (out / "learn_check_finals.png").stat().st_size
+    assert json.loads((results / "random_baseline.json").read_text())  # the baseline cached beside them
+    # --no-train scores the same runs again; merging twice replaces rather than duplicates.
     again = subprocess.run(command + ["--no-train"], capture_output=True, text=True, env=cli_env(), cwd=ROOT,
                            timeout=300)
     assert again.returncode == proc.returncode, again.stderr[-3000:]
-    # Scored by another evaluation tag: its own files, the same runs, those evaluations.
-    rescored = (out / "learn_check.json").read_text()
-    other = subprocess.run(command + ["--no-train", "--eval-tag", "eval/return_std"], capture_output=True,
-                           text=True, env=cli_env(), cwd=ROOT, timeout=300)
-    assert other.returncode in (0, 1), other.stderr[-3000:]
-    by_std = json.loads((out / "learn_check_return_std.json").read_text())
-    assert by_std["eval_tag"] == "eval/return_std" and summary["eval_tag"] == "eval/return"
-    stds = {str(run_dir): [m["eval/return_std"] for m in read_metrics(Path(run_dir)) if "eval/return_std" in m]
-            for run_dir in (r["run_dir"] for r in summary["runs"])}
-    assert {r["run_dir"]: r["evals"] for r in by_std["runs"]} == {
-        k: list(np.round(v, 1)) for k, v in stds.items()}
-    assert (out / "learn_check.json").read_text() == rescored  # the default files left alone
+    def timeless(runs):  # --no-train reads a run's minutes from its metrics, not the subprocess's wall clock
+        return [{k: v for k, v in r.items() if k != "train_minutes"} for r in runs]
+
+    assert timeless(json.loads((results / "learn_check.json").read_text())["runs"]) == timeless(merged["runs"])
+    assert len(json.loads((results / "checkpoint_evals.json").read_text())["rows"]) == 2
+    # --reproduce takes the row's experiment, overrides, objectives, behaviours, backgrounds and seeds.
+    args = learn_check.parse_args(["--reproduce", "smoke_row", "--results", str(results), "--steps", "400"])
+    assert (args.experiment, args.extra, args.objectives, args.behaviors, args.background, args.seeds) == (
+        "smoke", ["env.cache_mb=32"], ["dreamer"], ["dreamer_v1", "dreamer_v3"], ["none"], [0])
+    with pytest.raises(SystemExit, match="no row 'nope'"):
+        learn_check.parse_args(["--reproduce", "nope", "--results", str(results)])
 
 
 def test_threads_per_run_keep_the_callers_setting(monkeypatch):

@@ -1,4 +1,5 @@
-"""The README's commands work as written after its set-up, and its config table names the keys a user changes."""
+"""The README's and docs' commands work as written after the set-up, their links resolve, the config table names
+the keys a user changes, and the pages speak of the project, not of how it was made."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import re
 import shlex
 from pathlib import Path
 
+import pytest
 from omegaconf import OmegaConf
 
 from btrl.config_checks import check_overrides
@@ -14,14 +16,16 @@ from btrl.train import CPU_RUN_TIME
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+PAGES = {p.relative_to(ROOT).as_posix(): p.read_text()
+         for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "results" / "README.md"]}
 # Commands a README block may start with, besides the console scripts and make targets checked below.
 TOOLS = {"tensorboard", "jupyter", "python", "source", "pip", "wandb"}
 
 
-def code_commands() -> list[str]:
-    """Every command line of the README's ```bash blocks (continuations joined, comments dropped)."""
+def code_commands(text: str) -> list[str]:
+    """Every command line of a page's ```bash blocks (continuations joined, comments dropped)."""
     commands = []
-    for block in re.findall(r"```bash\n(.*?)```", README, flags=re.S):
+    for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
         for line in block.replace("\\\n", " ").splitlines():
             line = line.split("  #")[0].split(" # ")[0].strip()
             if line and not line.startswith("#"):
@@ -43,10 +47,10 @@ def console_scripts() -> set[str]:
     return {line.split("=")[0].strip() for line in lines}
 
 
-def test_every_command_runs_from_the_project_root_after_set_up():
+@pytest.mark.parametrize("page", sorted(PAGES))
+def test_every_command_runs_from_the_project_root_after_set_up(page):
     scripts, targets = console_scripts(), set(re.findall(r"^([a-z][a-z-]*):", (ROOT / "Makefile").read_text(), re.M))
-    commands = code_commands()
-    assert any(c.startswith("btrl-train") for c in commands)
+    commands = code_commands(PAGES[page])
     for command in commands:
         name, args = program(command)
         if name == "make":
@@ -58,16 +62,45 @@ def test_every_command_runs_from_the_project_root_after_set_up():
         for arg in args:  # files the command names exist in the repository
             if re.fullmatch(r"(benchmarks|notebooks|conf|src|tests)/[\w./-]+\.\w+", arg):
                 assert (ROOT / arg).exists(), command
+
+
+def test_the_readme_is_the_first_page():
+    assert len(README.splitlines()) <= 250
+    assert any(c.startswith("btrl-train") for c in code_commands(README))
     # The venv is put on PATH once, before the first bare command.
     assert README.index("source .venv/bin/activate") < README.index("\nbtrl-")
+    # What a CPU run should look like: the README's round numbers are the data's.
+    from btrl.analysis import learncheck, results
+
+    random = learncheck.random_entry(results.load("random_baseline"), learncheck.TASK, "none")["mean"]
+    assert f"scores about {round(random)}" in README
+    assert f"{learncheck.PLATEAU[0]:.0f}–{learncheck.PLATEAU[1]:.0f}, the plateau" in README
+    assert f"ends above {round(learncheck.GOAL * random, -1):.0f} (3× random)" in README
+
+
+@pytest.mark.parametrize("page", sorted(PAGES))
+def test_links_resolve_and_the_page_speaks_of_the_project(page):
+    text, base = PAGES[page], (ROOT / page).parent
+    for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text):
+        if not re.match(r"[a-z]+://", target):
+            assert (base / target).exists(), f"{page}: broken link {target}"
+    for anchor_page, anchor in re.findall(r"\]\(([\w./-]+\.md)#([\w-]+)\)", text):
+        headings = (base / anchor_page).read_text()
+        slugs = {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
+                 for h in re.findall(r"^#+ (.+)$", headings, flags=re.M)}
+        assert anchor in slugs, f"{page}: no heading #{anchor} in {anchor_page}"
+    history = re.findall(r"\b(?:session \d+|issue \d+|this session|#1\d\b|#[23]\d\b)", text, flags=re.I)
+    assert not history, f"{page} speaks of how the project was made: {history}"
+    assert "127.8" not in text and "42.6 ±" not in text  # one random baseline (100 episodes) and one goal
 
 
 def test_the_report_is_cited_by_its_title_not_by_a_missing_file():
     assert "BTRL: Barlow Twins for Model-Based Reinforcement Learning" in README
-    # Source files the README names exist (outputs a script writes, such as benchmarks/*.json, may not yet).
-    for path in re.findall(r"`((?:shared|src|conf|benchmarks|notebooks|tests)/[\w./-]+\.(?:py|yaml|ipynb|txt|md))`",
-                           README):
-        assert (ROOT / path).exists(), path
+    # Source and results files the pages name exist.
+    for page, text in PAGES.items():
+        pattern = r"`((?:src|conf|benchmarks|notebooks|tests|results)/[\w./-]+\.(?:py|yaml|ipynb|txt|md|json))`"
+        for path in re.findall(pattern, text):
+            assert (ROOT / path).exists(), f"{page}: {path}"
 
 
 def test_one_time_for_experiment_cpu_everywhere():
@@ -78,8 +111,8 @@ def test_one_time_for_experiment_cpu_everywhere():
 
 
 def table_keys() -> set[str]:
-    """Keys in the first column of the Configs table; `a.b` / `c` / `d` names a.b, a.c and a.d."""
-    section = README.split("## Configs")[1].split("\n## ")[0]
+    """Keys in the first column of docs/configuration.md's key table; `a.b` / `c` / `d` names a.b, a.c and a.d."""
+    section = PAGES["docs/configuration.md"].split("## Keys")[1].split("\n## ")[0]
     keys = set()
     for cell in re.findall(r"^\| (.+?) \|", section, flags=re.M):
         names = re.findall(r"`([\w.<>=]+)`", cell)
@@ -104,4 +137,4 @@ def test_config_table_names_the_keys_a_user_changes():
     wanted |= {"model.free_nats", "model.deter", "behavior.horizon", "behavior.actor_entropy", "task.name",
                "background.mask"}
     missing = sorted(wanted - table_keys())
-    assert not missing, f"keys missing from the README's config table: {missing}"
+    assert not missing, f"keys missing from docs/configuration.md's key table: {missing}"

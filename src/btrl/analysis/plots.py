@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
-from matplotlib.ticker import EngFormatter, FormatStrFormatter, MaxNLocator
+from matplotlib.ticker import EngFormatter, MaxNLocator, ScalarFormatter
 
 from btrl.analysis.reference import reference_curves, reference_kind, reference_summary
 from btrl.analysis.runs import ablation_keys, ablation_runs, eval_returns
@@ -90,6 +90,24 @@ def _overlay_reference(ax, task: str, background: str, max_step: float) -> bool:
     return not curves.empty
 
 
+# Axis labels of the tags btrl logs; any other tag is its own label.
+_TAG_LABELS = {"eval/return": "eval return", "train/return": "training episode return"}
+
+
+def _ylabel(tag: str) -> str:
+    return _TAG_LABELS.get(tag, tag)
+
+
+def _shared_steps(curve: pd.DataFrame, runs: int) -> tuple[pd.DataFrame, str]:
+    """The steps every one of a series' `runs` runs reaches, and its `n` label; all steps, `n=a–b` per step, when
+    they share none (runs with disjoint evaluation schedules): a point is never silently one run of "n=2"."""
+    shared = curve[curve["n"] == runs]
+    if len(shared):
+        return shared, f"n={runs}"
+    low, high = int(curve["n"].min()), int(curve["n"].max())
+    return curve, (f"n={low}" if low == high else f"n={low}–{high}") + " per step"
+
+
 def _series_label(objective: str, config: str) -> str:
     return f"{objective} [{config}]" if config else str(objective)
 
@@ -125,22 +143,27 @@ def plot_returns(df: pd.DataFrame, tag: str = "eval/return", tasks: Sequence[str
     colors = objective_colors(curves["objective"].unique())
     keys, show_background = _panel_keys(returns)
     fig, axes = _figure(len(keys))
-    missing = []
+    missing, dropped = [], []
     for ax, (task, background) in zip(axes, keys):
         panel = curves[(curves["task"] == task) & (curves["background"] == background)]
         series = panel[["objective", "_series"]].drop_duplicates().itertuples(index=False, name=None)
         for k, (objective, name) in enumerate(sorted(series)):
-            curve = panel[panel["_series"] == name]
             runs = returns[(returns["task"] == task) & (returns["background"] == background)
                            & (returns["_series"] == name)]["run"].nunique()
-            _band(ax, curve, colors[objective], f"{name} (n={runs})" if len(keys) == 1 else name)
+            curve, n_label = _shared_steps(panel[panel["_series"] == name], runs)
+            if len(curve) < (panel["_series"] == name).sum():
+                dropped.append(f"{name} on {task} ({background}): {(panel['_series'] == name).sum() - len(curve)}")
+            _band(ax, curve, colors[objective], f"{name} ({n_label})" if len(keys) == 1 else name)
             if k and panel[panel["objective"] == objective]["_series"].nunique() > 1:
                 ax.get_lines()[-1].set_linestyle((0, (5, 1 + k)))  # same objective, other config: dashes
         if reference and not _overlay_reference(ax, task, background, panel["step"].max()):
             missing.append(f"{task} ({background}, up to {panel['step'].max():,} env steps)")
         for i, (name, value) in enumerate((lines or {}).items()):
             ax.axhline(value, color="black", ls=":", lw=1.2, label=name, alpha=0.8 - 0.2 * i)
-        _style_axis(ax, task, background, show_background, "eval return" if tag == "eval/return" else tag)
+        _style_axis(ax, task, background, show_background, _ylabel(tag))
+    if dropped:
+        warnings.warn(f"{tag} curves show only the steps all their runs reach; steps left out: "
+                      + "; ".join(dropped), stacklevel=2)
     if missing:
         warnings.warn(f"no published curve for {'; '.join(missing)}; published curves: {reference_summary()}",
                       stacklevel=2)
@@ -192,7 +215,7 @@ def plot_ablation(df: pd.DataFrame, key: str, tag: str = "eval/return", tasks: S
             curve = panel[panel["_series"] == series]
             if len(curve):
                 _band(ax, curve, cmap[i], series)
-        _style_axis(ax, task, background, show_background, "eval return" if tag == "eval/return" else tag)
+        _style_axis(ax, task, background, show_background, _ylabel(tag))
     fig.suptitle(f"Effect of {key}")
     _legend(fig, axes)
     return fig
@@ -224,7 +247,11 @@ def _score_axis(ax, low: float, high: float) -> None:
     pad = 0.08 * span if span > 0 else max(abs(high) * 0.05, 1e-3)
     ax.set_xlim(low - pad, high + pad)
     ax.xaxis.set_major_locator(MaxNLocator(nbins=4, min_n_ticks=2))
-    ax.xaxis.set_major_formatter(FormatStrFormatter("%.3g"))
+    # As many decimals as the tick spacing needs (a fixed "%.3g" read 0.0747 three times on a narrow interval);
+    # no offset or exponent, which a reader of a score axis would miss.
+    formatter = ScalarFormatter(useOffset=False)
+    formatter.set_scientific(False)
+    ax.xaxis.set_major_formatter(formatter)
 
 
 def plot_aggregate(df: pd.DataFrame, metrics: Sequence[str] = ("iqm", "mean"), last: int = 1,

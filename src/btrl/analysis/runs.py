@@ -48,7 +48,8 @@ RUN_COLUMNS = ["run", "objective", "task", "background", "seed", "overrides", "c
 # it logged. They never split curves and never become ablation columns.
 INCIDENTAL_KEYS = ("seed", "device", "resume", "hydra", "callbacks", "logger", "trainer.steps",
                    "trainer.log_every", "trainer.max_nonfinite", "trainer.num_envs", "agent.compile",
-                   "agent.compile_mode", "env.cache_mb", "replay.capacity_frames")
+                   "agent.compile_mode", "env.cache_mb", "replay.capacity_frames", "trainer.tf32",
+                   "trainer.cudnn_benchmark")
 MAX_LABEL_KEYS = 3  # a config label lists at most this many differing keys
 VALUE_COLUMNS = ["step", "time", "tag", "value"]
 _META_KEYS = ("objective", "task", "background", "seed")

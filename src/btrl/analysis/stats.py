@@ -8,19 +8,22 @@
 - Probability of improvement P(X > Y): per task the probability that a run of X scores higher than a run of
   Y (Mann-Whitney U / (n_x n_y)), averaged over tasks, with a stratified bootstrap CI.
 
-The aggregate metrics are rliable's (Agarwal et al.'s library, the `analysis` extra:
-`pip install 'btrl[analysis]'`): `rliable.metrics.aggregate_iqm`, `aggregate_mean`, `aggregate_median` and
-`probability_of_improvement`. The bootstrap is btrl's: rliable's own (`rliable.library`) imports `arch`,
-and rliable 1.2 allows only arch < 8, whose 7.2 fails to import with pandas 3. Ours resamples runs within
-each task as rliable's StratifiedBootstrap does, and also takes tasks with different numbers of runs.
+The metrics and the interval estimates are rliable's (Agarwal et al.'s library, the `analysis` extra:
+`pip install 'btrl[analysis]'`, which pins pandas < 3 so that rliable's `arch` imports):
+`rliable.metrics.aggregate_iqm`, `aggregate_mean`, `aggregate_median`, `probability_of_improvement`, and
+`rliable.library.get_interval_estimates` (percentile stratified bootstrap) wherever every task has the same
+number of runs, which is the score matrix rliable takes. btrl's own resampler, the same stratified bootstrap,
+is kept only for tasks with different numbers of runs (a crashed seed), which rliable's matrices cannot hold.
 
 Every function takes a `seed` and builds its own `numpy.random.Generator`, so results are reproducible.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -119,6 +122,8 @@ def stratified_bootstrap_ci(scores_by_task: Mapping[str, Sequence[float]], metri
     tasks = [np.asarray(v, dtype=float) for _, v in sorted(scores_by_task.items()) if len(v)]
     if not tasks:
         raise ValueError("no scores to aggregate")
+    if len({len(t) for t in tasks}) == 1 and isinstance(metric, str):  # a (runs x tasks) matrix: rliable's
+        return _rliable_interval(tuple(map(tuple, np.stack(tasks, axis=1))), metric, n_boot, ci, seed)
     pooled = np.concatenate(tasks)
     point = float(fn(pooled[None, :], axis=-1)[0])
     rng = np.random.default_rng(seed)
@@ -127,6 +132,47 @@ def stratified_bootstrap_ci(scores_by_task: Mapping[str, Sequence[float]], metri
     alpha = (1.0 - ci) / 2.0
     low, high = np.quantile(boot, [alpha, 1.0 - alpha])
     return point, float(low), float(high)
+
+
+def _rliable_library():
+    try:
+        from rliable import library
+    except ImportError as error:  # rliable without a working arch (pandas >= 3): the analysis extra pins it
+        raise ImportError("btrl.analysis's intervals use rliable.library: pip install 'btrl[analysis]' "
+                          "(rliable with pandas < 3)") from error
+    return library
+
+
+@contextlib.contextmanager
+def _seeded_global_numpy(seed: int) -> Iterator[None]:
+    """rliable 1.2's StratifiedBootstrap draws its indices from numpy's global generator (`np.random.choice`),
+    not from the `random_state` it is given: seed the global one for the call and put its state back after."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():  # arch's note that rliable passes the deprecated `random_state`
+            warnings.simplefilter("ignore", FutureWarning)
+            yield
+    finally:
+        np.random.set_state(state)
+
+
+# The statistic each bootstrap sample is scored by: numpy's, equal to rliable's aggregate_iqm / _mean / _median of
+# a score matrix (tested) and ~7x faster inside rliable's per-sample loop (scipy's trim_mean costs ~0.7 ms a call).
+_POOLED = {"iqm": lambda m: iqm(m), "mean": np.mean, "median": np.median}
+
+
+@functools.lru_cache(maxsize=4096)  # a report asks for the same group's interval for its table and its figure
+def _rliable_interval(scores: tuple[tuple[float, ...], ...], metric: str, n_boot: int, ci: float,
+                      seed: int) -> tuple[float, float, float]:
+    """rliable's point estimate and percentile stratified-bootstrap interval of `metric` over a (runs, tasks)
+    score matrix (given as nested tuples, so that it can be cached)."""
+    stat = _POOLED[metric]
+    with _seeded_global_numpy(seed):
+        points, intervals = _rliable_library().get_interval_estimates(
+            {"x": np.asarray(scores, float)}, lambda m: np.array([stat(m)]), reps=n_boot,
+            confidence_interval_size=ci, random_state=np.random.RandomState(seed))
+    return float(points["x"][0]), float(intervals["x"][0, 0]), float(intervals["x"][1, 0])
 
 
 def probability_of_improvement(x_by_task: Mapping[str, Sequence[float]], y_by_task: Mapping[str, Sequence[float]],
@@ -143,7 +189,15 @@ def probability_of_improvement(x_by_task: Mapping[str, Sequence[float]], y_by_ta
     if not pairs:
         raise ValueError("no task has scores of both")
 
-    # The point estimate is rliable's (per task, one column each: its matrices need equal run counts).
+    if len({len(x) for x, _ in pairs}) == 1 and len({len(y) for _, y in pairs}) == 1:
+        # (runs x tasks) matrices of X and of Y: rliable's estimate, runs resampled independently per task.
+        xs, ys = np.stack([x for x, _ in pairs], axis=1), np.stack([y for _, y in pairs], axis=1)
+        with _seeded_global_numpy(seed):
+            points, intervals = _rliable_library().get_interval_estimates(
+                {"xy": [xs, ys]}, lambda a, b: np.array([poi(a, b)]), reps=n_boot, confidence_interval_size=ci,
+                random_state=np.random.RandomState(seed))
+        return float(points["xy"][0]), float(intervals["xy"][0, 0]), float(intervals["xy"][1, 0])
+    # Tasks with different run counts: rliable's per-task statistic, btrl's resampler.
     point = float(np.mean([poi(x[:, None], y[:, None]) for x, y in pairs]))
     rng = np.random.default_rng(seed)
     boot = np.zeros(n_boot)

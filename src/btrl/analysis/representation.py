@@ -1,0 +1,249 @@
+"""The representation benchmark's report: its tables and figure, from its rows (results/representation.json).
+
+A row is one probe of one world model: variant x task x background x seed x target at an update count, on
+one probe dataset (`data`: `random`, the held random actions, or `policy:<run>`, a trained run's actor; rows
+without it are `random`), with `r2_mean` (R² averaged over the target's dimensions), per-dim R², the penalty and
+the targets' spread. The benchmark (`benchmarks/bench_repr.py`) prints these tables after a run; `btrl-report`
+writes them into the docs. Rows of different datasets are never averaged together: a policy dataset's rows
+show as `<variant> (policy:<run>)`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+DIVERGED_LOSS = 1e8  # mean world-model loss of the last 20 updates above this (or non-finite): diverged
+CONTROL_STYLES = ("--", ":", "-.", (0, (5, 1)), (0, (1, 3)), (0, (3, 1, 1, 1)))  # actions@W reference lines
+
+
+def data_of(row: dict) -> str:
+    """The probe dataset of a row: `random` (held random actions; rows from before the field) or `policy:<run>`."""
+    return row.get("data", "random")
+
+
+def variant_label(variant: str, data: str) -> str:
+    """How a variant on a dataset is shown: the variant alone on the random dataset, else with the dataset."""
+    return variant if data == "random" else f"{variant} ({data})"
+
+
+def is_control(variant: str) -> bool:
+    """The model-free action-history controls (`actions@W`)."""
+    return variant.startswith("actions@")
+
+
+def summarize(rows: list[dict]) -> list[dict]:
+    """Mean, min and max of r2_mean over seeds, per variant x task x background x target x dataset (`data`);
+    each entry also has `label`, the variant as tables show it."""
+    groups: dict[tuple, list[float]] = {}
+    for r in rows:
+        if r["r2_mean"] is not None:
+            groups.setdefault((r["variant"], r["task"], r["background"], r["target"], data_of(r)),
+                              []).append(r["r2_mean"])
+    return [{"variant": v, "task": t, "background": b, "target": g, "data": d, "label": variant_label(v, d),
+             "mean": float(np.mean(x)), "min": float(np.min(x)), "max": float(np.max(x)), "seeds": len(x)}
+            for (v, t, b, g, d), x in sorted(groups.items())]
+
+
+def best_controls(rows: list[dict], target: str = "state") -> dict[tuple[str, str, str], tuple[str, float]]:
+    """Per (task, background, data): the action-history control with the highest `target` R² -> (variant, R²)."""
+    best: dict[tuple[str, str, str], tuple[str, float]] = {}
+    for s in summarize([r for r in rows if is_control(r["variant"]) and r["target"] == target]):
+        key = (s["task"], s["background"], s["data"])
+        if key not in best or s["mean"] > best[key][1]:
+            best[key] = (s["variant"], s["mean"])
+    return best
+
+
+def table(rows: list[dict], against_controls: bool = False) -> str:
+    """Markdown table: per variant x task, state R² (posterior, prior k=15) clean / natural, the natural state
+    R² on other episodes of the training videos (state_seen), reward R², and leakage.
+
+    against_controls: two more columns, the state R² clean / natural minus that of the best action-history
+    control (`actions@W`) on the same task, background and dataset: what the pixels added to the actions alone
+    (mean over seeds, min–max).
+    """
+    summary = {(s["label"], s["task"], s["background"], s["target"]): s for s in summarize(rows)}
+    variants = list(dict.fromkeys(variant_label(r["variant"], data_of(r)) for r in rows))
+    data = {variant_label(r["variant"], data_of(r)): data_of(r) for r in rows}
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    natural = [b for b in dict.fromkeys(r["background"] for r in rows) if b != "none"]
+    controls = best_controls(rows) if against_controls else {}
+
+    def cell(v, t, b, g):
+        s = summary.get((v, t, b, g))
+        return "–" if s is None else f"{s['mean']:.2f} ({s['min']:.2f}–{s['max']:.2f})"
+
+    def over_control(v, t, b):
+        s, best = summary.get((v, t, b, "state")), controls.get((t, b, data[v]))
+        if s is None or best is None or is_control(s["variant"]):
+            return "–"
+        return f"{s['mean'] - best[1]:+.2f} ({s['min'] - best[1]:+.2f}–{s['max'] - best[1]:+.2f})"
+
+    def diverged(v, t, b):
+        # A run whose world-model loss overflowed or blew up (its probes then read a broken latent).
+        runs = {(r["seed"], r["final_loss"]) for r in rows
+                if (variant_label(r["variant"], data_of(r)), r["task"], r["background"]) == (v, t, b)}
+        return f"{sum(1 for _, loss in runs if not loss < DIVERGED_LOSS)}/{len(runs)}" if runs else "–"
+
+    extra = " | state R² clean − best actions@W | state R² natural − best actions@W" if against_controls else ""
+    lines = ["| variant | task | state R² clean | state R² natural | state R² natural, training videos "
+             "| state@15 R² clean | state@15 R² natural "
+             "| reward R² clean | reward R² natural | leakage R² (background) | diverged runs clean, natural"
+             + extra + " |", "|" + "---|" * (11 + 2 * against_controls)]
+    for t in tasks:
+        for v in variants:
+            if not any(key[:2] == (v, t) for key in summary):  # a variant run on other tasks only
+                continue
+            nat = natural[0] if natural else "builtin"
+            line = (f"| {v} | {t} | {cell(v, t, 'none', 'state')} | {cell(v, t, nat, 'state')} | "
+                    f"{cell(v, t, nat, 'state_seen')} | "
+                    f"{cell(v, t, 'none', 'state@15')} | {cell(v, t, nat, 'state@15')} | "
+                    f"{cell(v, t, 'none', 'reward')} | {cell(v, t, nat, 'reward')} | "
+                    f"{cell(v, t, nat, 'background')} | {diverged(v, t, 'none')}, {diverged(v, t, nat)} |")
+            if against_controls:
+                line += f" {over_control(v, t, 'none')} | {over_control(v, t, nat)} |"
+            lines.append(line)
+    return "\n".join(lines)
+
+
+def coverage(rows: list[dict]) -> str:
+    """Per task x background: the test targets' per-dim std (mean over dims), so a reader sees the spread."""
+    seen = {}
+    for r in rows:
+        if r["target"] in ("state", "reward"):
+            background = variant_label(r["background"], data_of(r))  # a policy dataset is its own row
+            seen[(r["task"], background, r["target"])] = (np.mean(r["target_std"]), np.min(r["target_std"]),
+                                                          r["n_train"], r["n_test"])
+    lines = ["| task | background | target | test std (mean over dims) | smallest dim std | train / test frames |",
+             "|---|---|---|---|---|---|"]
+    for (t, b, g), (mean, low, n_train, n_test) in sorted(seen.items()):
+        lines.append(f"| {t} | {b} | {g} | {mean:.3f} | {low:.3f} | {n_train} / {n_test} |")
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    """State R² (posterior, prior k=15) clean vs natural per variant, and background leakage beside it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summary = {(s["label"], s["task"], s["background"], s["target"]): s for s in summarize(rows)}
+    # The model-free controls are reference lines on the state panels, not bars.
+    labels = list(dict.fromkeys(variant_label(r["variant"], data_of(r)) for r in rows))
+    controls = [v for v in labels if is_control(v)]
+    variants = [v for v in labels if v not in controls]
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    backgrounds = sorted(dict.fromkeys(r["background"] for r in rows), key=lambda b: b != "none")  # clean first
+    panels = [("state", "state R² (posterior)"), ("state@15", "state R² (prior, 15 steps open-loop)"),
+              ("background", "background leakage R²")]
+    fig, axes = plt.subplots(len(tasks), 3, figsize=(13, 3.2 * len(tasks)), squeeze=False)
+    x = np.arange(len(variants))
+    for i, task in enumerate(tasks):
+        for j, (target, title) in enumerate(panels):
+            ax = axes[i, j]
+            shown = [b for b in backgrounds if target != "background" or b != "none"]
+            width = 0.8 / max(1, len(shown))
+            for k, b in enumerate(shown):
+                stats = [summary.get((v, task, b, target)) for v in variants]
+                mean = [s["mean"] if s else np.nan for s in stats]
+                err = np.array([[s["mean"] - s["min"], s["max"] - s["mean"]] if s else [0, 0] for s in stats]).T
+                label = "clean" if b == "none" else f"natural ({b})"
+                ax.bar(x + (k - (len(shown) - 1) / 2) * width, mean, width, yerr=err, capsize=3, label=label,
+                       color="tab:blue" if b == "none" else "tab:orange")
+            if target.startswith("state"):
+                for style, control in zip(CONTROL_STYLES, controls):
+                    level = summary.get((control, task, "none", "state"))
+                    if level:
+                        ax.axhline(level["mean"], color="tab:gray", ls=style, lw=1.2,
+                                   label=f"{control}: last {control.split('@')[1].split(' ')[0]} actions, no model")
+            ax.set_xticks(x, variants, rotation=40, ha="right", fontsize=8)
+            ax.axhline(0, color="k", lw=0.5)
+            low = min([s["min"] for (v, t, b, g), s in summary.items() if t == task and g == target] + [0])
+            ax.set_ylim(min(-0.2, low - 0.05), 1.0)
+            ax.set_title(f"{task}: {title}", fontsize=9)
+            if i == 0 and j < 2:
+                ax.legend(fontsize=7)
+    fig.suptitle("Linear probes of the frozen latent state (bars: mean over seeds, whiskers: min-max)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def curves(rows: list[dict], task: str, background: str, target: str = "state"
+           ) -> dict[str, dict[str, list[tuple[int, float, float, float]]]]:
+    """Per dataset, per variant: [(updates, mean, min, max)] of `target` R² over seeds, by update count.
+
+    The model-free controls (updates 0) are left out; `controls` has their levels.
+    """
+    out: dict[str, dict[str, list]] = {}
+    groups: dict[tuple[str, str, int], list[float]] = {}
+    for r in rows:
+        if ((r["task"], r["background"], r["target"]) == (task, background, target) and r["r2_mean"] is not None
+                and not is_control(r["variant"]) and r.get("updates")):
+            groups.setdefault((data_of(r), r["variant"], int(r["updates"])), []).append(r["r2_mean"])
+    for (d, v, n), x in sorted(groups.items(), key=lambda item: item[0][2]):
+        out.setdefault(d, {}).setdefault(v, []).append((n, float(np.mean(x)), float(np.min(x)), float(np.max(x))))
+    # Variants in the order the rows name them, datasets random first.
+    order = list(dict.fromkeys(r["variant"] for r in rows))
+    return {d: {v: out[d][v] for v in order if v in out[d]}
+            for d in sorted(out, key=lambda d: (d != "random", d))}
+
+
+def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dict[str, list[str]]:
+    """State R² (posterior) against world-model updates on one task x background, one panel per probe dataset.
+
+    Per variant the mean over seeds with a min–max band; `oracle_*` variants (a state head on the latent) dashed,
+    the ceiling; `none` (and `none_*`: no representation objective) black, the floor; each action-history
+    control `actions@W` a grey horizontal line. Returns the variants drawn per dataset.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lines = curves(rows, task, background)
+    if not lines:
+        raise ValueError(f"no probe rows with an update count for {task} on background {background}")
+    levels = {(s["data"], s["variant"]): s["mean"] for s in summarize(rows)
+              if is_control(s["variant"]) and (s["task"], s["background"], s["target"]) == (task, background, "state")}
+    fig, axes = plt.subplots(1, len(lines), figsize=(7.5 * len(lines), 4.5), squeeze=False)
+    colours = iter(plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4)
+    colour: dict[str, str] = {}
+    drawn: dict[str, list[str]] = {}
+    for ax, (d, by_variant) in zip(axes[0], lines.items()):
+        for v, points in by_variant.items():
+            n, mean, low, high = (np.array(column) for column in zip(*points))
+            floor, ceiling = v == "none" or v.startswith("none_"), v.startswith("oracle")
+            if v not in colour:
+                colour[v] = "black" if v == "none" else next(colours)
+            name = f"{v} (ceiling)" if ceiling else f"{v} (floor)" if floor else v
+            ax.plot(n, mean, marker="o", ms=3, color=colour[v], ls="--" if ceiling else "-",
+                    lw=2.2 if floor else 1.5, label=name)
+            ax.fill_between(n, low, high, color=colour[v], alpha=0.15, lw=0)
+            drawn.setdefault(d, []).append(v)
+        for style, (control, level) in zip(CONTROL_STYLES, [(k[1], x) for k, x in levels.items() if k[0] == d]):
+            ax.axhline(level, color="tab:gray", ls=style, lw=1.2,
+                       label=f"{control}: last {control.split('@')[1]} actions, no model")
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_xscale("log")
+        updates = sorted({p[0] for points in by_variant.values() for p in points})
+        ax.set_xticks(updates, [str(u) for u in updates])
+        ax.minorticks_off()
+        low = min([p[2] for points in by_variant.values() for p in points] + [0])
+        ax.set_ylim(min(-0.1, low - 0.05), 1.0)
+        ax.set_xlabel("world-model updates")
+        ax.set_ylabel("state R² (posterior, held-out episodes)")
+        run = d.split(":", 1)[-1]
+        shown = "random actions held 1-20 steps" if d == "random" else f"run {run}'s actor, on clean frames"
+        ax.set_title(f"{task}, background {background}: episodes of {shown}", fontsize=9)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle("Linear probes of the frozen latent during training (mean over seeds, band: min-max)", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return drawn

@@ -1,0 +1,109 @@
+"""`btrl-report` (`make figures`): the pages' tables are the data's, a stale one is named, every figure a page shows
+is drawn into a fresh folder, and the results files keep their layout."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from btrl.analysis import report, results
+from cli import cli_env
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_report(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "btrl.analysis.report", *args], cwd=ROOT, env=cli_env(),
+                          capture_output=True, text=True, timeout=900)
+
+
+def test_every_table_in_the_pages_matches_the_results():
+    proc = run_report("--check")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "all tables match" in proc.stdout
+    # The pages do hold generated tables: the README's two and the docs' results.
+    pages = {p.name: p.read_text() for p in report.pages(ROOT)}
+    assert "<!-- table: presets -->" in pages["README.md"] and "<!-- table: headline -->" in pages["README.md"]
+    assert sum(text.count("<!-- table: ") for text in pages.values()) >= 20
+
+
+def make_project(tmp_path: Path, page: str) -> Path:
+    """A project root with one page and a copy of the results."""
+    root = tmp_path / "project"
+    (root / "docs").mkdir(parents=True)
+    shutil.copytree(ROOT / "results", root / "results")
+    (root / "README.md").write_text(page)
+    return root
+
+
+def test_a_table_is_rewritten_from_the_data_and_a_stale_one_is_named(tmp_path):
+    page = ("# t\n\ntext\n\n<!-- table: random_baseline -->\n| old |\n<!-- /table -->\n\n"
+            "<!-- table: learn_check rows=v3_best_clean policy=sample -->\n<!-- /table -->\nend\n")
+    root = make_project(tmp_path, page)
+    stale = report.check(root, report.Results(root / "results"))
+    assert stale == ["README.md: table random_baseline",
+                     "README.md: table learn_check rows=v3_best_clean policy=sample"]
+    assert report.main(["--root", str(root), "--no-figures"]) == 0
+    text = (root / "README.md").read_text()
+    assert text.startswith("# t\n\ntext\n\n<!-- table: random_baseline -->\n| task |") and text.endswith("end\n")
+    assert "| cartpole_swingup | clean | 100 | 46.6 ± 34.7 | 40.4–53.8 | 139.9 |" in text
+    # The learn-check line is the statistics of the stored evaluations: the final of each seed, the goal count.
+    data = results.load("learn_check", root / "results")
+    runs = [r for r in data["runs"] if r["row"] == "v3_best_clean" and r["policy"] == "sample"]
+    finals = [sum(r["evals"][-2:]) / 2 for r in runs]
+    assert ", ".join(f"{f:.1f}" for f in finals) in text
+    assert f"| {sum(f >= 3 * 46.63157922712363 for f in finals)} / {len(runs)} |" in text
+    assert report.check(root, report.Results(root / "results")) == []
+    # A changed evaluation in the data makes that table stale, and only that one.
+    runs[0]["evals"][-1] += 50.0
+    results.save("learn_check", data, root / "results")
+    assert report.check(root, report.Results(root / "results")) == [
+        "README.md: table learn_check rows=v3_best_clean policy=sample"]
+    proc = subprocess.run([sys.executable, "-m", "btrl.analysis.report", "--check", "--root", str(root)],
+                          env=cli_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1 and "differs from the data: README.md: table learn_check" in proc.stdout
+
+
+def test_bad_table_names_and_arguments_fail_clearly(tmp_path):
+    res = report.Results()
+    with pytest.raises(ValueError, match="unknown table 'nope'; valid: learn_check"):
+        report.render_table(res, "nope")
+    with pytest.raises(ValueError, match="is not key=value"):
+        report.render_table(res, "learn_check", " rows")
+    with pytest.raises(ValueError, match="no generator for figure x.png"):
+        report.figure_maker("x.png", res)
+    with pytest.raises(ValueError, match="no learn-check row 'nope'"):
+        report.figure_maker("learn_check_nope.png", res)
+    with pytest.raises(FileNotFoundError, match="no results file"):
+        results.load("nope")
+
+
+@pytest.mark.slow
+def test_make_figures_draws_every_figure_the_pages_show_into_a_fresh_folder(tmp_path):
+    out = tmp_path / "figures"
+    proc = run_report("--figures", str(out))
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    shown = report.shown_figures(report.pages(ROOT))
+    assert shown and {p.name for p in out.iterdir()} == set(shown)
+    assert all((out / name).stat().st_size > 5_000 for name in shown)
+    # Only figures a page shows are kept in the repository, and every shown one is there.
+    assert {p.name for p in (ROOT / "docs" / "figures").glob("*.png")} == set(shown)
+    assert "tables rewritten" not in proc.stdout  # the pages already held what the data gives
+
+
+def test_results_files_keep_one_layout_and_merge_by_key(tmp_path):
+    for name in results.studies():  # every file as save() writes it: a record per line, nothing reordered
+        path = ROOT / "results" / f"{name}.json"
+        assert results.dumps(json.loads(path.read_text())) == path.read_text(), name
+    header = {"schema": "x"}
+    results.merge_rows("s", [{"k": 1, "v": 1}, {"k": 2, "v": 2}], key=lambda r: r["k"], directory=tmp_path,
+                       header=header)
+    results.merge_rows("s", [{"k": 2, "v": 20}, {"k": 3, "v": 3}], key=lambda r: r["k"], directory=tmp_path)
+    data = results.load("s", tmp_path)
+    assert data["schema"] == "x" and data["rows"] == [{"k": 1, "v": 1}, {"k": 2, "v": 20}, {"k": 3, "v": 3}]
+    assert (tmp_path / "s.json").read_text().count("\n") == 1 + 1 + 1 + 3 + 1 + 1  # {, schema, rows:, 3, ], }
