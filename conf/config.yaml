@@ -29,6 +29,14 @@ agent:
   actor_lr_end: null  # a rate: the actor's is annealed linearly from actor_lr to it by the last update
   adam_eps: 1.0e-7  # the Keras default Dreamer used
   grad_clip: 100.0
+  # Each optimizer's own Adam eps and gradient-norm clip; null: the shared adam_eps / grad_clip above.
+  # DreamerV3 (2023): model 1e-8 and 1000, actor and critic 1e-5 and 100.
+  model_eps: null
+  actor_eps: null
+  critic_eps: null
+  model_clip: null
+  actor_clip: null
+  critic_clip: null
   expl_noise: 0.3
   # β of the exploring actions' noise spectrum (btrl/noise.py): 0 white, a fresh draw every step (Dreamer);
   # 1 pink (Eberhard et al. 2023), draws that persist long enough to swing cartpole's pole up.

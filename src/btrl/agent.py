@@ -35,12 +35,23 @@ class Agent(nn.Module):
                  actor_lr: float = 8e-5, critic_lr: float = 8e-5, actor_lr_end: float | None = None,
                  adam_eps: float = 1e-7,
                  grad_clip: float = 100.0, expl_noise: float = 0.3, noise_color: float = 0.0,
-                 compile: bool = False, compile_mode: str | None = None):
+                 compile: bool = False, compile_mode: str | None = None,
+                 model_eps: float | None = None, actor_eps: float | None = None, critic_eps: float | None = None,
+                 model_clip: float | None = None, actor_clip: float | None = None,
+                 critic_clip: float | None = None):
         super().__init__()
         for name, value in {"agent.model_lr": model_lr, "agent.actor_lr": actor_lr,
                             "agent.critic_lr": critic_lr, "agent.grad_clip": grad_clip}.items():
             if not value > 0:
                 raise ConfigError(f"{name} must be positive, got {value}")
+        own = {"eps": {"model": model_eps, "actor": actor_eps, "critic": critic_eps},
+               "clip": {"model": model_clip, "actor": actor_clip, "critic": critic_clip}}
+        for kind, values in own.items():
+            for part, value in values.items():
+                if value is not None and not value > 0:
+                    shared = "agent.adam_eps" if kind == "eps" else "agent.grad_clip"
+                    raise ConfigError(f"agent.{part}_{kind} must be positive or null (the shared {shared}), "
+                                      f"got {value}")
         if actor_lr_end is not None and not actor_lr_end > 0:
             raise ConfigError(f"agent.actor_lr_end must be positive or null (a constant rate), got {actor_lr_end}")
         if expl_noise < 0:
@@ -54,6 +65,10 @@ class Agent(nn.Module):
         # actor's late swings between good and bad policies; measured, it did not stop them (README, learn check).
         self.lr_ends = {"actor": None if actor_lr_end is None else float(actor_lr_end)}
         self.adam_eps, self.grad_clip, self.expl_noise = adam_eps, grad_clip, expl_noise
+        # Each optimizer's own Adam eps and gradient-norm clip, the shared ones where unset (null): DreamerV3
+        # (2023) gives the world model eps 1e-8 and clip 1000, the actor and critic 1e-5 and 100.
+        self.eps = {k: float(adam_eps if v is None else v) for k, v in own["eps"].items()}
+        self.clips = {k: float(grad_clip if v is None else v) for k, v in own["clip"].items()}
         # β of the collection noise's spectrum (btrl.noise); the Collector draws it, since it knows the episodes.
         self.noise_color = float(noise_color)
         self.imagination_starts = None  # the last training_step's posterior states (detached)
@@ -72,7 +87,7 @@ class Agent(nn.Module):
         self.behavior.compile_steps(True, mode)
 
     def configure_optimizers(self) -> dict[str, OptimizerSpec]:
-        """Adam for the world model (objective networks included), the actor and the critic.
+        """Adam for the world model (objective networks included), the actor and the critic, each its own eps and clip.
 
         The fused kernel where torch has one for the parameters' device (CPU, CUDA): the same update rule in
         one pass over all parameters, 3x faster than the default on this CPU at experiment=cpu sizes.
@@ -82,8 +97,8 @@ class Agent(nn.Module):
         for name, module in groups.items():
             params = list(module.parameters())
             fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in params)
-            optimizer = torch.optim.Adam(params, lr=self.lrs[name], eps=self.adam_eps, fused=fused or None)
-            specs[name] = OptimizerSpec(optimizer, params, self.grad_clip, self.lrs[name], self.lr_ends.get(name))
+            optimizer = torch.optim.Adam(params, lr=self.lrs[name], eps=self.eps[name], fused=fused or None)
+            specs[name] = OptimizerSpec(optimizer, params, self.clips[name], self.lrs[name], self.lr_ends.get(name))
         return specs
 
     def training_step(self, batch: dict[str, Tensor], diagnostics: bool = False

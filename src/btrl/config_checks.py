@@ -34,7 +34,8 @@ NON_NEGATIVE = ["objective.weight", "objective.lambd", "objective.noise", "objec
                 "model.reward_scale", "agent.expl_noise", "behavior.actor_entropy", "behavior.slow_critic_reg",
                 "behavior.actor_mean_reg"]
 POSITIVE = ["objective.eps", "agent.model_lr", "agent.actor_lr", "agent.critic_lr", "agent.actor_lr_end",
-            "agent.grad_clip",
+            "agent.grad_clip", "agent.model_eps", "agent.actor_eps", "agent.critic_eps", "agent.model_clip",
+            "agent.actor_clip", "agent.critic_clip",
             "trainer.train_ratio",
             "model.min_std", "behavior.init_std", "behavior.min_std", "behavior.mean_scale", "env.cache_mb",
             "behavior.max_std", "behavior.slow_critic_rate", "behavior.return_floor"]
