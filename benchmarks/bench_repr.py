@@ -360,8 +360,11 @@ def run_one(job: tuple) -> list[dict]:
                   + "  ".join(f"{target} {r['r2_mean']:.2f}" for target, r in by_target.items()
                               if r["r2_mean"] is not None) + f"  ({train_seconds:.0f} s train)", flush=True)
 
-    train_world_model(world_model, replay, run_updates, batch, length, cfg.agent.model_lr, cfg.agent.adam_eps,
-                      cfg.agent.grad_clip, resolve_precision(cfg.trainer.precision, torch.device("cpu")), seed,
+    # The world model's own eps and clip where a variant sets them (agent.model_eps / model_clip), as the Agent does.
+    eps = cfg.agent.adam_eps if cfg.agent.get("model_eps") is None else cfg.agent.model_eps
+    clip = cfg.agent.grad_clip if cfg.agent.get("model_clip") is None else cfg.agent.model_clip
+    train_world_model(world_model, replay, run_updates, batch, length, cfg.agent.model_lr, eps,
+                      clip, resolve_precision(cfg.trainer.precision, torch.device("cpu")), seed,
                       state_supervision, on_update=probe)
     return rows
 
