@@ -69,9 +69,6 @@ def machine() -> str:
     """The CPU's model name and the torch threads: what a speed row depends on."""
     import torch
 
-    name = "unknown CPU"
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        name = next((line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
-                     if line.startswith("model name")), name)
-    return f"{name}, {torch.get_num_threads()} torch threads"
+    from btrl.precision import cpu_model
+
+    return f"{cpu_model()}, {torch.get_num_threads()} torch threads"

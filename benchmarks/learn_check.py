@@ -486,16 +486,9 @@ def cpu_name() -> str:
     """The CPU's model name and whether it computes bf16 (what a figure's speed and precision depend on)."""
     import torch
 
-    from btrl.precision import native_bf16
+    from btrl.precision import cpu_model, native_bf16
 
-    name = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    name = cpu_model()
     return f"{name} ({'bf16 hardware' if native_bf16(torch.device('cpu')) else 'no bf16 hardware'})"
 
 

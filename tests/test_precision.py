@@ -99,3 +99,12 @@ def test_auto_on_cuda_follows_the_gpus_capability(monkeypatch, capability, chose
     if chosen == "32":
         with pytest.warns(RuntimeWarning, match=r"trainer.precision=bf16 on cuda.*no native bf16"):
             assert resolve_precision("bf16", torch.device("cuda")) == "bf16"
+
+
+def test_cpu_model_and_flags_from_one_cpuinfo(tmp_path):
+    from btrl.precision import cpu_flags, cpu_model
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: AMD EPYC 7B13\nflags\t\t: fpu avx2 fma\n")
+    assert cpu_model(info) == "AMD EPYC 7B13" and cpu_flags(info) == {"fpu", "avx2", "fma"}
+    assert cpu_model(tmp_path / "missing") == "unknown CPU" and cpu_flags(tmp_path / "missing") == frozenset()

@@ -32,17 +32,27 @@ def check_precision(precision: object) -> str:
     return name
 
 
-@functools.cache
-def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
-    """The CPU's feature flags from /proc/cpuinfo (empty where there is none, e.g. macOS)."""
+def _cpuinfo_field(name: str, cpuinfo: Path) -> str | None:
+    """The first `name : value` line of /proc/cpuinfo (None where there is no such file or line, e.g. macOS)."""
     try:
         text = cpuinfo.read_text()
     except OSError:
-        return frozenset()
+        return None
     for line in text.splitlines():
-        if line.startswith("flags"):
-            return frozenset(line.partition(":")[2].split())
-    return frozenset()
+        if line.startswith(name):
+            return line.partition(":")[2].strip()
+    return None
+
+
+@functools.cache
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none, e.g. macOS)."""
+    return frozenset((_cpuinfo_field("flags", cpuinfo) or "").split())
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's model name (what a timing or a precision depends on), "unknown CPU" where it is not listed."""
+    return _cpuinfo_field("model name", cpuinfo) or "unknown CPU"
 
 
 def native_bf16(device: torch.device, flags: frozenset[str] | None = None) -> bool:
