@@ -35,7 +35,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from btrl.behavior.actor_critic import lambda_return  # noqa: E402
-from btrl.behavior.dreamer_v3 import TwoHotCritic, symexp  # noqa: E402
+from btrl.behavior.dreamer_v3 import TwoHotCritic  # noqa: E402
+from btrl.networks import symexp  # noqa: E402
 
 
 def discounted_to_go(reward: np.ndarray, gamma: float) -> np.ndarray:

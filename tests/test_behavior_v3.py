@@ -324,10 +324,10 @@ class _ActionIsState(nn.Module):
     """A world whose next stochastic state is the action taken, rewarded −|s|²: the best action is 0."""
 
     class _RSSM(nn.Module):
-        def _project_action(self, action):
-            return action
+        def noise_like(self, stoch):
+            return torch.randn_like(stoch)
 
-        def _prior(self, stoch, deter, action, noise):
+        def prior_step(self, stoch, deter, action, noise):
             return RSSMState(action, torch.ones_like(action), action, deter)
 
     def __init__(self):

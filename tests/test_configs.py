@@ -77,7 +77,8 @@ def test_experiment_composes_and_validates(experiment):
 
 
 # Experiments that choose their behaviour learner (and set its options); every other one leaves Dreamer v1's.
-BEHAVIOR_EXPERIMENTS = {"cpu_best": "btrl.behavior.DreamerV3Behavior"}
+BEHAVIOR_EXPERIMENTS = {e: "btrl.behavior.DreamerV3Behavior" for e in ("cpu_best", "cpu_dreamer_v3", "dreamer_v3",
+                                                                     "r2dreamer")}
 
 
 @pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if e not in BEHAVIOR_EXPERIMENTS])

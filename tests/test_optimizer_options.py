@@ -51,7 +51,11 @@ def test_each_optimizer_gets_its_own_eps_and_clip_when_set():
                                                              "critic": (1e-5, 100.0)}
 
 
-@pytest.mark.parametrize("experiment", [None, *EXPERIMENTS])
+# The presets that set DreamerV3's per-optimiser values on purpose (tested below).
+V3_OPTIMIZER_EXPERIMENTS = ("dreamer_v3", "r2dreamer")
+
+
+@pytest.mark.parametrize("experiment", [None, *(e for e in EXPERIMENTS if e not in V3_OPTIMIZER_EXPERIMENTS)])
 def test_every_config_builds_the_same_optimizers_as_the_shared_keys(experiment):
     """The new keys default to null, so every config keeps one eps and one clip: today's optimisers."""
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3", job_name="test_optimizer_options"):
@@ -62,6 +66,19 @@ def test_every_config_builds_the_same_optimizers_as_the_shared_keys(experiment):
     a = cfg.agent
     assert _settings(agent.configure_optimizers()) == {
         name: (pytest.approx(a[f"{name}_lr"]), a.adam_eps, a.grad_clip) for name in PARTS}
+
+
+@pytest.mark.parametrize("experiment", V3_OPTIMIZER_EXPERIMENTS)
+def test_the_dreamer_v3_presets_build_the_2023_optimizers(experiment):
+    """experiment=dreamer_v3 and r2dreamer: model 1e-4 / eps 1e-8 / clip 1000, actor and critic 3e-5 / 1e-5 / 100."""
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3", job_name="test_optimizer_options"):
+        cfg = compose(config_name="config", overrides=[f"experiment={experiment}"])
+    validate(cfg)
+    tiny = _tiny_agent()
+    agent = instantiate(cfg.agent, compile=False)(world_model=tiny.world_model, behavior=tiny.behavior)
+    assert _settings(agent.configure_optimizers()) == {
+        "model": (1e-4, 1e-8, 1000.0), "actor": (3e-5, 1e-5, 100.0), "critic": (3e-5, 1e-5, 100.0)}
+    assert cfg.agent.expl_noise == 0  # DreamerV3 collects plain policy samples
 
 
 def test_dreamer_v3_values_compose_from_the_command_line():

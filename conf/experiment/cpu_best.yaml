@@ -20,7 +20,7 @@ behavior:
   eval_policy: sample     # DreamerV3 evaluates a policy sample
   replay_value: 0.3       # DreamerV3's repval loss: the critic also learns from the replayed real rewards
 model:
-  kl_balance: dreamerv3  # DreamerV3's KL split (dynamics 1.0, representation 0.1) ...
+  kl_balance: dreamerv3  # = dreamerv3_head, danijar/dreamerv3's KL split today (dynamics 1.0, representation 0.1) ...
   free_nats: 1.0         # ... with its free bits, 1 nat per step
   free_nats_mode: step
 trainer:

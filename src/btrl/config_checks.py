@@ -22,7 +22,8 @@ CONF_DIR = Path(__file__).resolve().parent / "conf"
 POSITIVE_INTS = [
     "env.size", "env.action_repeat", "env.episode_length",
     "model.cnn_depth", "model.deter", "model.stoch", "model.hidden", "model.reward_units",
-    "model.reward_layers", "behavior.horizon", "behavior.actor_units", "behavior.actor_layers",
+    "model.reward_layers", "model.classes", "model.reward_bins", "behavior.horizon", "behavior.actor_units",
+    "behavior.actor_layers",
     "behavior.critic_units", "behavior.critic_layers", "objective.proj_dim", "objective.proj_units",
     "objective.depth", "objective.dim", "objective.feat_units", "objective.embed_units", "objective.code_units",
     "trainer.steps", "trainer.train_every", "trainer.batch_size", "trainer.batch_length",
@@ -39,7 +40,8 @@ POSITIVE = ["objective.eps", "agent.model_lr", "agent.actor_lr", "agent.critic_l
             "trainer.train_ratio",
             "model.min_std", "behavior.init_std", "behavior.min_std", "behavior.mean_scale", "env.cache_mb",
             "behavior.max_std", "behavior.slow_critic_rate", "behavior.return_floor"]
-UNIT_INTERVAL = ["behavior.gamma", "behavior.lambda_", "behavior.slow_critic_rate", "behavior.return_decay"]
+UNIT_INTERVAL = ["model.unimix", "behavior.gamma", "behavior.lambda_", "behavior.slow_critic_rate",
+                 "behavior.return_decay"]
 # What makes a resumed run a different experiment: these must match the run being resumed.
 MUST_MATCH_ON_RESUME = ["task", "background", "env.size", "env.action_repeat", "env.episode_length",
                         "env.camera", "model", "objective", "behavior", "seed"]

@@ -1,4 +1,5 @@
-"""Dreamer v1 networks: the convolutional encoder and decoder, a plain MLP, and Keras's initialisation.
+"""Networks: Dreamer v1's (convolutional encoder and decoder, plain MLP, Keras init) and DreamerV3's (normalised
+encoder, decoder and MLPs, the LayerNorm GRU, symlog two-hot heads).
 
 Shared by the world model, the objectives and the behaviour learner, so it sits below all three.
 """
@@ -134,3 +135,199 @@ class MLP(nn.Sequential):
         super().__init__(*modules)
         self.in_dim = in_dim
         self.out_dim = out_dim
+
+
+# ------------------------------------------------- DreamerV3 pieces (the v3 world model and behaviour share them)
+def symlog(x: Tensor) -> Tensor:
+    """sign(x) log(1 + |x|): compresses large magnitudes, ~identity near 0 (DreamerV3, eq. 1)."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: Tensor) -> Tensor:
+    """Inverse of symlog: sign(x) (exp|x| − 1)."""
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+def two_hot(x: Tensor, bins: Tensor) -> Tensor:
+    """Two-hot encoding (..., K) of x (...) over the sorted `bins` (K,): weights on the two nearest bins.
+
+    The weights interpolate linearly, so Σ_k w_k b_k = x inside the range; values outside it go to the end
+    bin. Same cases as 2023 `jaxutils.DiscDist.log_prob`.
+    """
+    k = bins.shape[0]
+    x = x.clamp(bins[0], bins[-1])
+    above = torch.searchsorted(bins, x.contiguous(), right=True).clamp(1, k - 1)  # first bin > x (or the last)
+    below = above - 1
+    lo, hi = bins[below], bins[above]
+    w_above = ((x - lo) / (hi - lo)).clamp(0, 1)
+    target = torch.zeros(*x.shape, k, dtype=x.dtype, device=x.device)
+    target.scatter_(-1, below.unsqueeze(-1), (1 - w_above).unsqueeze(-1))
+    target.scatter_add_(-1, above.unsqueeze(-1), w_above.unsqueeze(-1))
+    return target
+
+
+def norm_mlp(in_dim: int, out_dim: int, units: int, layers: int, out_scale: float = 1.0) -> nn.Sequential:
+    """`layers` × (Linear, LayerNorm, SiLU), then a linear output whose Glorot weights are × out_scale."""
+    blocks: list[nn.Module] = []
+    dim = in_dim
+    for _ in range(layers):
+        blocks += [nn.Linear(dim, units), nn.LayerNorm(units), nn.SiLU()]
+        dim = units
+    blocks.append(nn.Linear(dim, out_dim))
+    for module in blocks:
+        if isinstance(module, nn.Linear):  # DreamerV3's fan-avg init; zero biases
+            nn.init.xavier_uniform_(module.weight)
+            nn.init.zeros_(module.bias)
+    with torch.no_grad():
+        blocks[-1].weight.mul_(out_scale)
+    return nn.Sequential(*blocks)
+
+
+CRITIC_TWOHOTS = ("symlog", "symexp")
+
+
+class TwoHotHead(nn.Module):
+    """A scalar (the critic's value, the v3 world model's reward) as a softmax over `bins` two-hot bins, laid
+    out one of two ways (`twohot`):
+
+    - "symlog" (2023 `jaxutils.DiscDist`): bins equally spaced in symlog(value) over [-20, 20], the target
+      two-hot encoded in symlog space, the prediction symexp of the expected bin. That is symexp(E[symlog G]),
+      below E[G] whenever the distribution is spread (Jensen): 28.8 for an even bet on returns of 10 and 80.
+    - "symexp" (HEAD `embodied/jax/heads.py` symexp_twohot, `outs.TwoHot`): bins at symexp of an equally
+      spaced half-grid over [-20, 0], mirrored, so they are dense near 0 and sparse far out; the target is
+      two-hot encoded in raw value and the prediction is the expected bin itself, the distribution's mean
+      (45.0 for that bet).
+    """
+
+    def __init__(self, feat_dim: int, units: int = 400, layers: int = 3, bins: int = 255, twohot: str = "symlog"):
+        super().__init__()
+        if bins < 2:
+            raise ConfigError(f"bins must be at least 2, got {bins}")
+        if twohot not in CRITIC_TWOHOTS:
+            raise ConfigError(f"the two-hot layout (critic_twohot) must be one of {', '.join(CRITIC_TWOHOTS)}, "
+                              f"got {twohot!r}")
+        self.twohot = twohot
+        # Zero output layer: uniform probabilities, and a prediction of exactly 0 by symmetry (outscale 0.0).
+        self.net = norm_mlp(feat_dim, bins, units, layers, out_scale=0.0)
+        if twohot == "symlog":
+            grid = torch.linspace(-20.0, 20.0, bins)
+            # Exactly antisymmetric (linspace's middle bin is 7e-8, not 0), as HEAD builds its bins from one half.
+            self.register_buffer("bins", (grid - grid.flip(0)) / 2)
+        else:
+            # HEAD's construction: an odd count has one bin at 0, an even count two.
+            half = symexp(torch.linspace(-20.0, 0.0, (bins - 1) // 2 + 1 if bins % 2 else bins // 2))
+            other = -half[:-1].flip(0) if bins % 2 else -half.flip(0)
+            self.register_buffer("bins", torch.cat([half, other]))
+
+    def logits(self, feat: Tensor) -> Tensor:
+        """Logits (..., K) over the bins, float32 also under autocast."""
+        return self.net(feat).float()
+
+    def forward(self, feat: Tensor) -> Tensor:
+        """Value of feat (..., F) -> (...): the expected bin, through symexp for symlog bins."""
+        probs = self.logits(feat).softmax(-1)
+        # Summed from the middle outwards, so uniform probabilities over symmetric bins give exactly 0
+        # (a plain left-to-right sum leaves ~1e-7; HEAD outs.TwoHot.pred).
+        half, odd = divmod(len(self.bins), 2)
+        inner = probs[..., :half] * self.bins[:half]
+        outer = probs[..., half + odd:] * self.bins[half + odd:]
+        expected = (inner.flip(-1) + outer).sum(-1)  # the middle bin (odd K) is 0
+        return symexp(expected) if self.twohot == "symlog" else expected
+
+    def loss(self, feat: Tensor, target: Tensor) -> Tensor:
+        """Cross-entropy (...,) of the prediction at feat against the two-hot target."""
+        return self.cross_entropy(self.logits(feat), target)
+
+    def cross_entropy(self, logits: Tensor, target: Tensor) -> Tensor:
+        """Cross-entropy (...,) of `logits` (..., K) against the two-hot encoding of target (detached): of
+        symlog(target) for symlog bins, of target itself for symexp bins."""
+        target = target.detach().float()
+        target = two_hot(symlog(target) if self.twohot == "symlog" else target, self.bins)
+        return -(target * logits.log_softmax(-1)).sum(-1)
+
+
+class ChannelNorm(nn.LayerNorm):
+    """LayerNorm over the channels of an image batch (N, C, H, W), as DreamerV3 normalises its convolutions."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        # (N, H, W, C) is a free view of a channels_last tensor, and normalising its last dim is one kernel.
+        return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
+class NormConvEncoder(nn.Module):
+    """DreamerV3's encoder: four k4 s2 convolutions (depth × 1, 2, 4, 8), each with ChannelNorm and SiLU,
+    halving the image to size/16 (64 px -> 4 × 4): (..., C, H, W) -> (..., out_dim)."""
+
+    def __init__(self, depth: int = 32, in_channels: int = 3, size: int = 64) -> None:
+        super().__init__()
+        _check_positive(depth=depth, in_channels=in_channels, size=size)
+        if size % 16:
+            raise ConfigError(f"NormConvEncoder: image size must be a multiple of 16, got {size}")
+        channels = [in_channels, depth, 2 * depth, 4 * depth, 8 * depth]
+        layers: list[nn.Module] = []
+        for c_in, c_out in itertools.pairwise(channels):
+            # No bias: the norm right after removes it.
+            layers += [nn.Conv2d(c_in, c_out, 4, stride=2, padding=1, bias=False), ChannelNorm(c_out), nn.SiLU()]
+        self.net = nn.Sequential(*layers)
+        self.in_channels, self.size = in_channels, size
+        self.out_dim = 8 * depth * (size // 16) ** 2
+        self.to(memory_format=torch.channels_last)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        """Embed images (..., C, H, W) in [-0.5, 0.5] as (..., out_dim)."""
+        assert obs.shape[-3:] == (self.in_channels, self.size, self.size), obs.shape
+        lead = obs.shape[:-3]
+        x = obs.reshape(-1, *obs.shape[-3:]).contiguous(memory_format=torch.channels_last)  # (N, C, H, W)
+        return self.net(x).reshape(*lead, self.out_dim)  # (..., E)
+
+
+class NormConvDecoder(nn.Module):
+    """DreamerV3's decoder: a linear layer to (8·depth, size/16, size/16), then four k4 s2 transposed
+    convolutions back to the image, ChannelNorm and SiLU after all but the last: feat (..., F) -> (..., C, H, W)."""
+
+    def __init__(self, feat_dim: int, depth: int = 32, out_channels: int = 3, size: int = 64) -> None:
+        super().__init__()
+        _check_positive(feat_dim=feat_dim, depth=depth, out_channels=out_channels, size=size)
+        if size % 16:
+            raise ConfigError(f"NormConvDecoder: image size must be a multiple of 16, got {size}")
+        self.side = size // 16
+        self.fc = nn.Linear(feat_dim, 8 * depth * self.side ** 2)
+        channels = [8 * depth, 4 * depth, 2 * depth, depth]
+        layers: list[nn.Module] = []
+        for c_in, c_out in itertools.pairwise(channels):
+            layers += [nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1, bias=False), ChannelNorm(c_out),
+                       nn.SiLU()]
+        layers.append(nn.ConvTranspose2d(depth, out_channels, 4, stride=2, padding=1))
+        self.net = nn.Sequential(*layers)
+        self.feat_dim, self.depth = feat_dim, depth
+        self.out_shape = (out_channels, size, size)
+        self.to(memory_format=torch.channels_last)
+
+    def forward(self, feat: Tensor) -> Tensor:
+        """Decode features (..., F) into mean images (..., C, H, W)."""
+        assert feat.shape[-1] == self.feat_dim, feat.shape
+        lead = feat.shape[:-1]
+        x = self.fc(feat.reshape(-1, self.feat_dim)).view(-1, 8 * self.depth, self.side, self.side)
+        x = self.net(x.contiguous(memory_format=torch.channels_last))  # (N, C, H, W)
+        assert x.shape[1:] == self.out_shape, x.shape
+        return x.reshape(*lead, *self.out_shape)
+
+
+class LayerNormGRUCell(nn.Module):
+    """DreamerV3's GRU: one bias-free linear layer on [x, h] for the three gates, LayerNorm over them, and an
+    update gate biased by -1, so a fresh cell keeps about 73% of its state each step: (N, I), (N, H) -> (N, H)."""
+
+    def __init__(self, input_size: int, hidden_size: int, update_bias: float = -1.0) -> None:
+        super().__init__()
+        _check_positive(input_size=input_size, hidden_size=hidden_size)
+        self.linear = nn.Linear(input_size + hidden_size, 3 * hidden_size, bias=False)
+        self.norm = nn.LayerNorm(3 * hidden_size)
+        self.input_size, self.hidden_size, self.update_bias = input_size, hidden_size, update_bias
+
+    def forward(self, x: Tensor, h: Tensor) -> Tensor:
+        parts = self.norm(self.linear(torch.cat([x, h], -1)))  # (N, 3H)
+        reset, cand, update = parts.chunk(3, -1)
+        reset = torch.sigmoid(reset)
+        cand = torch.tanh(reset * cand)
+        update = torch.sigmoid(update + self.update_bias)
+        return update * cand + (1 - update) * h

@@ -69,8 +69,10 @@ def restore_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Rest
     checkpoint = load_checkpoint(run_dir)
     if checkpoint is None:
         raise ConfigError(f"{run_dir} has no readable checkpoint (checkpoints/latest.pt or previous.pt)")
-    # The RSSM's first layer reads [stoch, action]: the action size without building a simulator.
-    action_dim = int(checkpoint["agent"]["world_model.rssm.img_in.weight"].shape[1]) - int(cfg.model.stoch)
+    # The RSSM's first layer reads [stoch, action]: the action size without building a simulator. The flat
+    # sample is stoch values (Gaussian) or stoch one-hot latents of `classes` classes (categorical).
+    stoch_size = int(cfg.model.stoch) * int(cfg.model.get("classes") or 1)
+    action_dim = int(checkpoint["agent"]["world_model.rssm.img_in.weight"].shape[1]) - stoch_size
     agent = build_agent(cfg, action_dim)
     agent.load_state_dict(checkpoint["agent"])
     agent.to(device).eval()

@@ -16,9 +16,9 @@
                Fitted on the first half (in time) of each training episode, scored on the second half: it
                asks whether the latent keeps the distractor, not whether a decoder generalises to new footage
 
-Features are deter ⊕ the stochastic state's *mean* (not a sample): the probe measures what the state
-holds, not the sampling noise. Train and test sets are separate episodes; the caller draws the test
-episodes on the eval videos.
+Features are deter ⊕ the stochastic state's *expectation* (not a sample): the Gaussian's mean, or a
+categorical model's class probabilities. The probe measures what the state holds, not the sampling noise.
+Train and test sets are separate episodes; the caller draws the test episodes on the eval videos.
 """
 
 from __future__ import annotations
@@ -115,21 +115,16 @@ def _r2_per_dim(y: np.ndarray, pred: np.ndarray) -> tuple[list[float | None], li
 
 
 # ------------------------------------------------------------------------------------------ the latent side
-def _mean_state(state):
-    """The state with its sample replaced by the mean (a deterministic open-loop rollout)."""
-    from btrl.world_model.rssm import RSSMState
-
-    return RSSMState(state.mean, state.std, state.mean, state.deter)
-
-
 @torch.no_grad()
 def latent_features(world_model: torch.nn.Module, episodes: Sequence[dict[str, np.ndarray]],
                     horizons: Sequence[int] = (1, 15)) -> dict[str, list[np.ndarray]]:
     """Per episode: 'posterior' (L, F) and 'prior@k' (L - k, F) for t = k..L-1, float32 numpy.
 
     prior@k at time t: from the posterior at t - k, the prior rolled k steps open-loop with the actions
-    actually taken (action[t] is the one that led to obs[t]). Filter and rollout follow the stochastic
-    state's mean, so the features are deterministic.
+    actually taken (action[t] is the one that led to obs[t]). Filter and rollout feed each step the state's mode
+    and the features are its expectation, so they are deterministic: deter ⊕ the Gaussian's mean
+    (model=dreamer_v1), or deter ⊕ the class probabilities with each latent's likeliest class fed on
+    (model=dreamer_v3).
     """
     rssm = world_model.rssm
     device = next(world_model.parameters()).device
@@ -141,7 +136,7 @@ def latent_features(world_model: torch.nn.Module, episodes: Sequence[dict[str, n
         embed = torch.cat([world_model.encode(chunk) for chunk in obs.split(128, dim=1)], 1)  # (1, L, E)
         post, _ = rssm.observe(embed, action, is_first, sample=False)
         post = post[0]  # (L, ...)
-        out["posterior"].append(post.feat.float().cpu().numpy())
+        out["posterior"].append(post.expectation().feat.float().cpu().numpy())
         length = obs.shape[1]
         for k in horizons:
             if k >= length:
@@ -149,8 +144,10 @@ def latent_features(world_model: torch.nn.Module, episodes: Sequence[dict[str, n
                 continue
             state = post[:length - k]  # starts t = 0..L-k-1, one rollout each, all at once
             for j in range(1, k + 1):
-                state = _mean_state(rssm.img_step(state, action[0, j:length - k + j]))
-            out[f"prior@{k}"].append(state.feat.float().cpu().numpy())
+                # Each step's input is the mode, as the filter's (one-hot classes for a categorical model: what
+                # its network saw in training); the features are the expectation, as the posterior's.
+                state = rssm.img_step(state, action[0, j:length - k + j]).mode()
+            out[f"prior@{k}"].append(state.expectation().feat.float().cpu().numpy())
     return out
 
 

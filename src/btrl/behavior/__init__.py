@@ -6,10 +6,8 @@ from btrl.behavior.dreamer_v3 import (
     DreamerV3Behavior,
     PercentileNormalizer,
     TwoHotCritic,
-    symexp,
-    symlog,
-    two_hot,
 )
+from btrl.networks import symexp, symlog, two_hot
 
 __all__ = ["Actor", "ActorCritic", "BoundedNormalActor", "Critic", "DreamerV3Behavior", "PercentileNormalizer",
            "TwoHotCritic", "frozen", "lambda_return", "symexp", "symlog", "two_hot"]

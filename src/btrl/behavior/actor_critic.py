@@ -19,7 +19,7 @@ from torch.distributions import Independent, Normal, TanhTransform, TransformedD
 from btrl.errors import ConfigError
 from btrl.networks import keras_init_
 from btrl.world_model.fast import MaybeCompiled
-from btrl.world_model.rssm import RSSMState
+from btrl.world_model.rssm import LatentState
 
 
 def lambda_return(reward: Tensor, value: Tensor, discount: Tensor, bootstrap: Tensor,
@@ -206,10 +206,10 @@ class ActorCritic(nn.Module):
                       state_noise: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """One imagined step from feat (N, F) = deter ⊕ stoch -> next (feat, stoch, deter)."""
         action = self.actor.rsample(feat, action_noise)  # (N, A)
-        prior = rssm._prior(stoch, deter, rssm._project_action(action), state_noise)
+        prior = rssm.prior_step(stoch, deter, action, state_noise)
         return prior.feat, prior.stoch, prior.deter
 
-    def imagine(self, rssm: nn.Module, start: RSSMState) -> tuple[Tensor, Tensor]:
+    def imagine(self, rssm: nn.Module, start: LatentState) -> tuple[Tensor, Tensor]:
         """A rollout from start (N, ...): rssm.imagine with this actor, fused per step.
 
         Returns features (H+1, N, F) and the standard-normal draws (H, N, A) behind the actions taken from
@@ -221,13 +221,13 @@ class ActorCritic(nn.Module):
             # Drawn outside the (possibly compiled) step, in the order actor(f).rsample() and img_step draw.
             # float32 also under bf16 autocast, so a bf16 run samples what a float32 run samples.
             action_noise = torch.randn(*stoch.shape[:-1], self.action_dim, device=feat.device)
-            state_noise = torch.randn_like(stoch, dtype=torch.float32)
+            state_noise = rssm.noise_like(stoch)
             feat, stoch, deter = self._step(rssm, feat, stoch, deter, action_noise, state_noise)
             feats.append(feat)
             noises.append(action_noise)
         return torch.stack(feats, 0), torch.stack(noises, 0)
 
-    def loss(self, world_model: nn.Module, start: "RSSMState", replay_reward: Tensor | None = None
+    def loss(self, world_model: nn.Module, start: "LatentState", replay_reward: Tensor | None = None
              ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """Actor and critic losses from rollouts that start at `start` (any leading dims, detached here).
 

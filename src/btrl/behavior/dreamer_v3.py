@@ -46,8 +46,9 @@ from torch import Tensor, nn
 
 from btrl.behavior.actor_critic import exploring_action, frozen, lambda_return
 from btrl.errors import ConfigError
+from btrl.networks import TwoHotHead, norm_mlp
 from btrl.world_model.fast import MaybeCompiled
-from btrl.world_model.rssm import RSSMState
+from btrl.world_model.rssm import LatentState
 
 ACTOR_GRADS = ("reinforce", "backprop")
 EVAL_POLICIES = ("mean", "sample")
@@ -77,51 +78,6 @@ def evaluating_with(behavior: nn.Module, policy: str | None, source: str = "poli
         yield policy
     finally:
         behavior.eval_policy = own
-
-
-def symlog(x: Tensor) -> Tensor:
-    """sign(x) log(1 + |x|): compresses large magnitudes, ~identity near 0 (DreamerV3, eq. 1)."""
-    return torch.sign(x) * torch.log1p(x.abs())
-
-
-def symexp(x: Tensor) -> Tensor:
-    """Inverse of symlog: sign(x) (exp|x| − 1)."""
-    return torch.sign(x) * torch.expm1(x.abs())
-
-
-def two_hot(x: Tensor, bins: Tensor) -> Tensor:
-    """Two-hot encoding (..., K) of x (...) over the sorted `bins` (K,): weights on the two nearest bins.
-
-    The weights interpolate linearly, so Σ_k w_k b_k = x inside the range; values outside it go to the end
-    bin. Same cases as 2023 `jaxutils.DiscDist.log_prob`.
-    """
-    k = bins.shape[0]
-    x = x.clamp(bins[0], bins[-1])
-    above = torch.searchsorted(bins, x.contiguous(), right=True).clamp(1, k - 1)  # first bin > x (or the last)
-    below = above - 1
-    lo, hi = bins[below], bins[above]
-    w_above = ((x - lo) / (hi - lo)).clamp(0, 1)
-    target = torch.zeros(*x.shape, k, dtype=x.dtype, device=x.device)
-    target.scatter_(-1, below.unsqueeze(-1), (1 - w_above).unsqueeze(-1))
-    target.scatter_add_(-1, above.unsqueeze(-1), w_above.unsqueeze(-1))
-    return target
-
-
-def mlp(in_dim: int, out_dim: int, units: int, layers: int, out_scale: float = 1.0) -> nn.Sequential:
-    """`layers` × (Linear, LayerNorm, SiLU), then a linear output whose Glorot weights are × out_scale."""
-    blocks: list[nn.Module] = []
-    dim = in_dim
-    for _ in range(layers):
-        blocks += [nn.Linear(dim, units), nn.LayerNorm(units), nn.SiLU()]
-        dim = units
-    blocks.append(nn.Linear(dim, out_dim))
-    for module in blocks:
-        if isinstance(module, nn.Linear):  # DreamerV3's fan-avg init; zero biases
-            nn.init.xavier_uniform_(module.weight)
-            nn.init.zeros_(module.bias)
-    with torch.no_grad():
-        blocks[-1].weight.mul_(out_scale)
-    return nn.Sequential(*blocks)
 
 
 class PercentileNormalizer(nn.Module):
@@ -174,7 +130,7 @@ class BoundedNormalActor(nn.Module):
         if not 0 < min_std < max_std:
             raise ConfigError(f"behavior.min_std and max_std must satisfy 0 < min_std < max_std, got "
                               f"{min_std}, {max_std}")
-        self.net = mlp(feat_dim, 2 * action_dim, units, layers)
+        self.net = norm_mlp(feat_dim, 2 * action_dim, units, layers)
         self.min_std, self.max_std = min_std, max_std
 
     def forward(self, feat: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -206,65 +162,8 @@ class BoundedNormalActor(nn.Module):
         return self.mean_std(feat)[0]
 
 
-CRITIC_TWOHOTS = ("symlog", "symexp")
-
-
-class TwoHotCritic(nn.Module):
-    """v(s) as a softmax over `bins` two-hot bins, laid out one of two ways (`twohot`):
-
-    - "symlog" (2023 `jaxutils.DiscDist`): bins equally spaced in symlog(value) over [-20, 20], the target
-      two-hot encoded in symlog space, the prediction symexp of the expected bin. That is symexp(E[symlog G]),
-      below E[G] whenever the distribution is spread (Jensen): 28.8 for an even bet on returns of 10 and 80.
-    - "symexp" (HEAD `embodied/jax/heads.py` symexp_twohot, `outs.TwoHot`): bins at symexp of an equally
-      spaced half-grid over [-20, 0], mirrored, so they are dense near 0 and sparse far out; the target is
-      two-hot encoded in raw value and the prediction is the expected bin itself, the distribution's mean
-      (45.0 for that bet).
-    """
-
-    def __init__(self, feat_dim: int, units: int = 400, layers: int = 3, bins: int = 255, twohot: str = "symlog"):
-        super().__init__()
-        if bins < 2:
-            raise ConfigError(f"behavior.bins must be at least 2, got {bins}")
-        if twohot not in CRITIC_TWOHOTS:
-            raise ConfigError(f"behavior.critic_twohot must be one of {', '.join(CRITIC_TWOHOTS)}, got {twohot!r}")
-        self.twohot = twohot
-        # Zero output layer: uniform probabilities, and a prediction of exactly 0 by symmetry (outscale 0.0).
-        self.net = mlp(feat_dim, bins, units, layers, out_scale=0.0)
-        if twohot == "symlog":
-            grid = torch.linspace(-20.0, 20.0, bins)
-            # Exactly antisymmetric (linspace's middle bin is 7e-8, not 0), as HEAD builds its bins from one half.
-            self.register_buffer("bins", (grid - grid.flip(0)) / 2)
-        else:
-            # HEAD's construction: an odd count has one bin at 0, an even count two.
-            half = symexp(torch.linspace(-20.0, 0.0, (bins - 1) // 2 + 1 if bins % 2 else bins // 2))
-            other = -half[:-1].flip(0) if bins % 2 else -half.flip(0)
-            self.register_buffer("bins", torch.cat([half, other]))
-
-    def logits(self, feat: Tensor) -> Tensor:
-        """Logits (..., K) over the bins, float32 also under autocast."""
-        return self.net(feat).float()
-
-    def forward(self, feat: Tensor) -> Tensor:
-        """Value of feat (..., F) -> (...): the expected bin, through symexp for symlog bins."""
-        probs = self.logits(feat).softmax(-1)
-        # Summed from the middle outwards, so uniform probabilities over symmetric bins give exactly 0
-        # (a plain left-to-right sum leaves ~1e-7; HEAD outs.TwoHot.pred).
-        half, odd = divmod(len(self.bins), 2)
-        inner = probs[..., :half] * self.bins[:half]
-        outer = probs[..., half + odd:] * self.bins[half + odd:]
-        expected = (inner.flip(-1) + outer).sum(-1)  # the middle bin (odd K) is 0
-        return symexp(expected) if self.twohot == "symlog" else expected
-
-    def loss(self, feat: Tensor, target: Tensor) -> Tensor:
-        """Cross-entropy (...,) of the prediction at feat against the two-hot target."""
-        return self.cross_entropy(self.logits(feat), target)
-
-    def cross_entropy(self, logits: Tensor, target: Tensor) -> Tensor:
-        """Cross-entropy (...,) of `logits` (..., K) against the two-hot encoding of target (detached): of
-        symlog(target) for symlog bins, of target itself for symexp bins."""
-        target = target.detach().float()
-        target = two_hot(symlog(target) if self.twohot == "symlog" else target, self.bins)
-        return -(target * logits.log_softmax(-1)).sum(-1)
+# The critic is the shared two-hot head; the name stays for checkpoints, tests and users.
+TwoHotCritic = TwoHotHead
 
 
 class DreamerV3Behavior(nn.Module):
@@ -316,22 +215,22 @@ class DreamerV3Behavior(nn.Module):
         # Into [-1, 1] for the dynamics, by a factor without gradient (2023 RSSM action_clip): the world model
         # never saw actions outside the box, and the pathwise gradient still flows.
         clipped = action * (1.0 / action.detach().abs().clamp(min=1.0))
-        prior = rssm._prior(stoch, deter, rssm._project_action(clipped), state_noise)
+        prior = rssm.prior_step(stoch, deter, clipped, state_noise)
         return prior.feat, prior.stoch, prior.deter, action
 
-    def imagine(self, rssm: nn.Module, start: RSSMState) -> tuple[Tensor, Tensor]:
+    def imagine(self, rssm: nn.Module, start: LatentState) -> tuple[Tensor, Tensor]:
         """Features (H+1, N, F) of a rollout from start (N, ...) and the actions (H, N, A) taken from feat[:-1]."""
         feat, stoch, deter = start.feat, start.stoch, start.deter
         feats, actions = [feat], []
         for _ in range(self.horizon):
             action_noise = torch.randn(*stoch.shape[:-1], self.action_dim, device=feat.device)
-            state_noise = torch.randn_like(stoch, dtype=torch.float32)
+            state_noise = rssm.noise_like(stoch)
             feat, stoch, deter, action = self._step(rssm, feat, stoch, deter, action_noise, state_noise)
             feats.append(feat)
             actions.append(action)
         return torch.stack(feats, 0), torch.stack(actions, 0)
 
-    def _rollout(self, world_model: nn.Module, start: RSSMState) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _rollout(self, world_model: nn.Module, start: LatentState) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Imagined features (H+1, N, F), actions (H, N, A), rewards (H, N) and bootstrap values (H+1, N)."""
         target_critic = self.slow_critic if self.slow_target else self.critic
         if self.actor_grad == "reinforce":
@@ -343,7 +242,7 @@ class DreamerV3Behavior(nn.Module):
             feat, action = self.imagine(world_model.rssm, start)
             return feat, action, world_model.reward(feat[1:]).float(), target_critic(feat)
 
-    def loss(self, world_model: nn.Module, start: RSSMState, replay_reward: Tensor | None = None
+    def loss(self, world_model: nn.Module, start: LatentState, replay_reward: Tensor | None = None
              ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """Actor and critic losses from rollouts that start at `start` (any leading dims, detached here).
 
@@ -395,7 +294,7 @@ class DreamerV3Behavior(nn.Module):
         metrics["actor/raw_mean_abs"] = raw_mean.detach().abs().mean()
         return actor_loss, critic_loss, metrics
 
-    def replay_value_loss(self, replay: RSSMState, reward: Tensor, imagined: Tensor) -> tuple[Tensor, Tensor]:
+    def replay_value_loss(self, replay: LatentState, reward: Tensor, imagined: Tensor) -> tuple[Tensor, Tensor]:
         """The critic's loss at replayed states (B, T, ...) towards λ-returns of the real rewards (B, T).
 
         imagined (B·T,): the imagined λ-return from each replayed state, the bootstrap of the replayed return
@@ -428,7 +327,7 @@ class DreamerV3Behavior(nn.Module):
                              self.slow_critic_rate)
 
     @torch.no_grad()
-    def _metrics(self, start: RSSMState, returns: Tensor, reward: Tensor, value: Tensor, entropy: Tensor,
+    def _metrics(self, start: LatentState, returns: Tensor, reward: Tensor, value: Tensor, entropy: Tensor,
                  scale: Tensor) -> dict[str, Tensor]:
         # Share of start states whose eval action is pinned at the bound (as for Dreamer v1).
         saturated = (self.actor.mode(start.feat).abs() > 0.99).float().mean()

@@ -79,8 +79,8 @@ class BarlowTwinsObjective(Objective):
                  weight: float = 0.001, lambd: float = 0.01, proj_dim: int = 1000, proj_units: int = 400,
                  proj_layers: int = 1, detach_embed: bool = False, normalize: bool = False,
                  target: str = "posterior", form: str = "report", eps: float = 1e-5,
-                 variance_floor: str = "absolute") -> None:
-        super().__init__(embed_dim, feat_dim, obs_shape, weight=weight)
+                 variance_floor: str = "absolute", networks: str = "v1") -> None:
+        super().__init__(embed_dim, feat_dim, obs_shape, weight=weight, networks=networks)
         if lambd < 0:
             raise ConfigError(f"Barlow Twins lambd must be >= 0, got {lambd}")
         if form not in ("report", "r2"):

@@ -14,6 +14,7 @@ if TYPE_CHECKING:  # objectives read states, they never build them: no import of
     from btrl.world_model.rssm import RSSMState
 
 TARGETS = ("posterior", "prior")
+NETWORKS = ("v1", "v3")
 
 
 class Objective(nn.Module):
@@ -26,7 +27,7 @@ class Objective(nn.Module):
     has_decoder: bool = False
 
     def __init__(self, embed_dim: int, feat_dim: int, obs_shape: tuple[int, int, int], *,
-                 weight: float = 1.0) -> None:
+                 weight: float = 1.0, networks: str = "v1") -> None:
         super().__init__()
         if embed_dim <= 0 or feat_dim <= 0:
             raise ConfigError(f"embed_dim and feat_dim must be positive, got {embed_dim}, {feat_dim}")
@@ -36,6 +37,11 @@ class Objective(nn.Module):
             raise ConfigError(f"objective weight must be >= 0, got {weight}")
         self.embed_dim, self.feat_dim, self.obs_shape = embed_dim, feat_dim, tuple(obs_shape)
         self.weight = float(weight)
+        if networks not in NETWORKS:
+            raise ConfigError(f"objective networks must be one of {', '.join(NETWORKS)}, got {networks!r}")
+        # Which world model's network style the objective's own networks follow (the world model passes it):
+        # v1 (Dreamer v1's plain ReLU/ELU layers) or v3 (DreamerV3's normalised SiLU layers).
+        self.networks = networks
         # Set by `recording()` on logging steps: the next loss() keeps what images() needs.
         self.record_images = False
 
@@ -83,8 +89,8 @@ class NoObjective(Objective):
     """`objective=none`: no representation loss, the latent is shaped by reward + KL alone (the control)."""
 
     def __init__(self, embed_dim: int, feat_dim: int, obs_shape: tuple[int, int, int], *,
-                 weight: float = 0.0) -> None:
-        super().__init__(embed_dim, feat_dim, obs_shape, weight=weight)
+                 weight: float = 0.0, networks: str = "v1") -> None:
+        super().__init__(embed_dim, feat_dim, obs_shape, weight=weight, networks=networks)
 
     def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
              prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:

@@ -25,8 +25,8 @@ class InfoNCEObjective(Objective):
 
     def __init__(self, embed_dim: int, feat_dim: int, obs_shape: tuple[int, int, int], *,
                  weight: float = 1.0, dim: int = 200, feat_units: int = 200, embed_units: int = 400,
-                 head_activation: bool = True, target: str = "posterior") -> None:
-        super().__init__(embed_dim, feat_dim, obs_shape, weight=weight)
+                 head_activation: bool = True, target: str = "posterior", networks: str = "v1") -> None:
+        super().__init__(embed_dim, feat_dim, obs_shape, weight=weight, networks=networks)
         # CVRL's critic: feat -> Dense(200) -> Dense(200), embed -> Dense(400) -> Dense(200), ELU after every
         # layer, the last included (`obs_enc2`, `state_merge2` in CVRL's models.py); head_activation=False
         # ends both heads with a linear layer (btrl before this correction).

@@ -31,7 +31,7 @@ from btrl.networks import MLP
 from btrl.objectives.base import Objective
 
 if TYPE_CHECKING:
-    from btrl.world_model.rssm import RSSMState
+    from btrl.world_model.rssm import LatentState, RSSMState
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -55,8 +55,8 @@ class TPCObjective(Objective):
     def __init__(self, embed_dim: int, feat_dim: int, obs_shape: tuple[int, int, int], *,
                  weight: float = 1.0, noise: float = 0.2, warm_up: int = 5, consistency: float = 0.1,
                  iid_weight: float = 1.0, center_weight: float = 0.01, code: str = "posterior",
-                 stoch: int = 30, code_units: int = 200) -> None:
-        super().__init__(embed_dim, feat_dim, obs_shape, weight=weight)
+                 stoch: int = 30, code_units: int = 200, networks: str = "v1") -> None:
+        super().__init__(embed_dim, feat_dim, obs_shape, weight=weight, networks=networks)
         for name, value in {"noise": noise, "consistency": consistency, "iid_weight": iid_weight,
                             "center_weight": center_weight}.items():
             if value < 0:
@@ -69,6 +69,9 @@ class TPCObjective(Objective):
             raise ConfigError(f"objective.code must be 'posterior' or 'embed', got {code!r}")
         self.noise, self.warm_up, self.consistency = float(noise), warm_up, float(consistency)
         self.iid_weight, self.center_weight, self.code = float(iid_weight), float(center_weight), code
+        if code == "embed" and networks == "v3":
+            raise ConfigError("objective.code=embed needs Gaussian latents (model=dreamer_v1); categorical latents "
+                              "(model=dreamer_v3) use code=posterior")
         self.code_head: nn.Module | None = MLP(embed_dim, stoch, code_units, 1) if code == "embed" else None
 
     def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
@@ -78,6 +81,15 @@ class TPCObjective(Objective):
         if T <= self.warm_up:
             raise ConfigError(f"objective=tpc skips the first {self.warm_up} steps: trainer.batch_length must be "
                               f"longer, got {T}")
+        if hasattr(post, "logits"):  # categorical latents (model=dreamer_v3)
+            total, metrics = self._categorical_terms(post, prior)
+        else:
+            total, metrics = self._gaussian_terms(embed, post, prior)
+        return -total, metrics
+
+    def _gaussian_terms(self, embed: Tensor, post: RSSMState, prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+        """TPC's terms for Gaussian latents: codes are the posterior means (or the embed head's), scored by
+        the priors' Gaussian densities."""
         clean = self.code_head(embed) if self.code_head is not None else post.mean  # (B, T, S)
         assert clean.shape == prior.mean.shape, (clean.shape, prior.mean.shape)
         clean_t = clean.transpose(0, 1)  # (T, B, S): negatives are the other sequences at the same step
@@ -96,4 +108,31 @@ class TPCObjective(Objective):
             center = -clean.flatten(0, 1).mean(0).pow(2).sum()
             total = total + self.center_weight * center
             metrics["objective/center"] = center.detach()
-        return -total, metrics
+        return total, metrics
+
+    def _categorical_terms(self, post: LatentState, prior: LatentState) -> tuple[Tensor, dict[str, Tensor]]:
+        """TPC's terms for categorical latents: the code of o_t is the posterior's class probabilities c (T, B,
+        L, C) and its score under a state's distribution p is Σ c · log p, the code's expected log-likelihood.
+        The sample is already the code's noise, so `noise` is not used; iid_nce scores codes under the other
+        posteriors of the step."""
+        if self.code_head is not None:
+            raise ConfigError("objective.code=embed needs Gaussian latents (model=dreamer_v1); categorical latents "
+                              "use code=posterior")
+        w = self.warm_up
+        code_t = post.probs.transpose(0, 1)  # (T, B, L, C)
+        prior_t = prior.logits.float().log_softmax(-1).transpose(0, 1)  # (T, B, L, C)
+        scores = torch.einsum("tilc,tjlc->tij", code_t[w:], prior_t[w:])  # (T - w, B, B)
+        nce = nce_same_step(scores)
+        cons = scores.diagonal(dim1=1, dim2=2).mean()
+        total = nce + self.consistency * cons
+        metrics = {"objective/nce": nce.detach(), "objective/consistency": cons.detach()}
+        if self.iid_weight:
+            post_t = post.logits.float().log_softmax(-1).transpose(0, 1)  # (T, B, L, C)
+            iid = nce_same_step(torch.einsum("tilc,tjlc->tij", code_t, post_t))
+            total = total + self.iid_weight * iid
+            metrics["objective/iid_nce"] = iid.detach()
+        if self.center_weight:
+            center = -code_t.flatten(2).flatten(0, 1).mean(0).pow(2).sum()
+            total = total + self.center_weight * center
+            metrics["objective/center"] = center.detach()
+        return total, metrics

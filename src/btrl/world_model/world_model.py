@@ -12,7 +12,7 @@ from btrl.errors import ConfigError
 from btrl.objectives.base import Objective
 from btrl.objectives.diagnostics import collapse_metrics
 from btrl.networks import MLP, ConvEncoder, keras_init_
-from btrl.world_model.rssm import FREE_NATS_MODES, RSSM, RSSMState, kl_weights
+from btrl.world_model.rssm import FREE_NATS_MODES, RSSM, LatentState, kl_weights
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -37,6 +37,17 @@ class WorldModel(nn.Module):
                  free_nats: float = 3.0, kl_scale: float = 1.0, reward_scale: float = 1.0,
                  kl_balance: float | str | None = None, free_nats_mode: str = "batch") -> None:
         super().__init__()
+        height = self._check_settings(obs_shape, free_nats, kl_scale, reward_scale, kl_balance, free_nats_mode)
+        self.encoder = ConvEncoder(cnn_depth, in_channels=3, size=height)
+        self.rssm = RSSM(action_dim, self.encoder.out_dim, deter=deter, stoch=stoch, hidden=hidden,
+                         min_std=min_std)
+        self.reward_head = MLP(self.rssm.feat_dim, 1, reward_units, reward_layers)
+        self._attach_objective(objective, action_dim, "v1")
+        self.apply(keras_init_)
+
+    def _check_settings(self, obs_shape: tuple[int, int, int], free_nats: float, kl_scale: float,
+                        reward_scale: float, kl_balance: float | str | None, free_nats_mode: str) -> int:
+        """ConfigError for a bad setting before anything is built; keeps the loss settings; -> image size."""
         self.obs_shape = _channels_first(tuple(obs_shape))  # (3, H, W)
         _, height, width = self.obs_shape
         if height != width:
@@ -44,25 +55,24 @@ class WorldModel(nn.Module):
         for name, value in {"free_nats": free_nats, "kl_scale": kl_scale, "reward_scale": reward_scale}.items():
             if value < 0:
                 raise ConfigError(f"WorldModel {name} must be >= 0, got {value}")
-        kl_weights(kl_balance)  # ConfigError for a bad value, before anything is built
+        kl_weights(kl_balance)
         if free_nats_mode not in FREE_NATS_MODES:
             raise ConfigError(f"model.free_nats_mode must be one of {', '.join(FREE_NATS_MODES)}, "
                               f"got {free_nats_mode!r}")
-        self.kl_balance, self.free_nats_mode = kl_balance, free_nats_mode
-        self.encoder = ConvEncoder(cnn_depth, in_channels=3, size=height)
-        self.rssm = RSSM(action_dim, self.encoder.out_dim, deter=deter, stoch=stoch, hidden=hidden,
-                         min_std=min_std)
-        self.reward_head = MLP(self.rssm.feat_dim, 1, reward_units, reward_layers)
+        self.kl_balance, self.free_nats_mode, self.free_nats = kl_balance, free_nats_mode, free_nats
+        self._loss_scales = {"reward": reward_scale, "kl": kl_scale}
+        return height
+
+    def _attach_objective(self, objective: Callable[..., Objective], action_dim: int, networks: str) -> None:
+        """Build the objective on this model's sizes (its networks in the model's style) and the loss weights."""
         self.objective = objective(embed_dim=self.encoder.out_dim, feat_dim=self.rssm.feat_dim,
-                                   obs_shape=self.obs_shape)
+                                   obs_shape=self.obs_shape, networks=networks)
         if not isinstance(self.objective, Objective):
             raise ConfigError(f"objective must build an Objective, got {type(self.objective).__name__}")
         self.action_dim = action_dim
         self.embed_dim = self.encoder.out_dim
         self.feat_dim = self.rssm.feat_dim
-        self.free_nats = free_nats
-        self.scales = {"objective": self.objective.weight, "reward": reward_scale, "kl": kl_scale}
-        self.apply(keras_init_)
+        self.scales = {"objective": self.objective.weight, **self._loss_scales}
 
     def preprocess(self, obs: Tensor) -> Tensor:
         """uint8 (..., H, W, 3) -> float (..., 3, H, W) in [-0.5, 0.5]; (..., 3, H, W) input is accepted too."""
@@ -83,8 +93,13 @@ class WorldModel(nn.Module):
         """Predicted reward mean (...,) for features (..., F)."""
         return self.reward_head(feat).squeeze(-1)
 
+    def reward_loss(self, feat: Tensor, reward: Tensor) -> tuple[Tensor, Tensor]:
+        """(-log N(reward; prediction, 1) averaged over (B, T), the prediction (B, T)) for feat (B, T, F)."""
+        pred = self.reward(feat)  # (B, T)
+        return 0.5 * (reward - pred).pow(2).mean() + _HALF_LOG_2PI, pred
+
     def loss(self, batch: dict[str, Tensor],
-             diagnostics: bool = False) -> tuple[Tensor, dict[str, Tensor], RSSMState]:
+             diagnostics: bool = False) -> tuple[Tensor, dict[str, Tensor], LatentState]:
         """World-model loss on a replay batch -> (loss, metrics, posterior states (B, T, ...))."""
         obs = self.preprocess(batch["obs"])  # (B, T, 3, H, W)
         B, T = obs.shape[:2]
@@ -94,8 +109,7 @@ class WorldModel(nn.Module):
         feat = post.feat  # (B, T, F)
         with self.objective.recording(diagnostics):
             objective_loss, objective_metrics = self.objective.loss(obs, embed, post, prior)
-        reward_pred = self.reward(feat)  # (B, T)
-        reward_loss = 0.5 * (batch["reward"] - reward_pred).pow(2).mean() + _HALF_LOG_2PI
+        reward_loss, reward_pred = self.reward_loss(feat, batch["reward"])  # (), (B, T)
         kl_loss, kl = self.rssm.kl_loss(post, prior, self.free_nats, self.kl_balance, self.free_nats_mode)
 
         terms = {"objective": objective_loss, "reward": reward_loss, "kl": kl_loss}
