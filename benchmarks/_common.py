@@ -50,19 +50,40 @@ def row(name: str, samples: list[float], unit: str, baseline: str | None = None,
 
 def print_table(rows: list[dict]) -> None:
     """Print rows as an aligned text table."""
-    print(f"{'name':34s} {'median':>12s} {'min':>10s} {'max':>10s} {'unit':>10s} {'ratio':>7s}  baseline")
+    width = max([34, *(len(r["name"]) for r in rows)])
+    print(f"{'name':{width}s} {'median':>12s} {'min':>10s} {'max':>10s} {'unit':>10s} {'ratio':>7s}  baseline")
     for r in rows:
         ratio = "" if r["ratio"] is None else f"{r['ratio']:.3f}"
-        print(f"{r['name']:34s} {r['median']:12.4g} {r['min']:10.4g} {r['max']:10.4g} {r['unit']:>10s} "
+        print(f"{r['name']:{width}s} {r['median']:12.4g} {r['min']:10.4g} {r['max']:10.4g} {r['unit']:>10s} "
               f"{ratio:>7s}  {r['baseline'] or ''}")
 
 
 def save_rows(rows: list[dict], path: Path = RESULTS) -> None:
-    """Merge rows into the speed study's file by name (newer rows replace older ones of the same name)."""
+    """Merge rows into the speed study's file by (name, machine): a newer row replaces an older one of the same
+    name measured on the same machine; rows of other machines stay. A row without `machine` gets this CPU's."""
     from btrl.analysis import results
 
-    results.merge_rows(path.stem, rows, key=lambda r: r["name"], directory=path.parent,
+    rows = with_machine(rows)
+    results.merge_rows(path.stem, rows, key=lambda r: (r["name"], r.get("machine")), directory=path.parent,
                        header={"schema": "results/README.md#speedjson", "machine": machine()})
+
+
+def row_machine(device: str = "cpu") -> str:
+    """A speed row's `machine`: the CPU's model name (btrl.precision.cpu_model), and the GPU's for a CUDA row."""
+    from btrl.precision import cpu_model
+
+    if str(device).startswith("cuda"):
+        import torch
+
+        return f"{cpu_model()}, {torch.cuda.get_device_name(torch.device(device))}"
+    return cpu_model()
+
+
+def with_machine(rows: list[dict], device: str = "cpu") -> list[dict]:
+    """`rows`, each with a `machine` field (rows that have one keep it)."""
+    for r in rows:
+        r.setdefault("machine", row_machine(device))
+    return rows
 
 
 def machine() -> str:

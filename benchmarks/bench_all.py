@@ -5,12 +5,17 @@
     ratio, (c) env frames/s clean vs natural background (bench_env.run), (d) wall time per 1000 env steps of
     an experiment=smoke run, split into collect / update / log, (e) `--parts cpu_update`: the update at
     experiment=cpu sizes (model=small, its actor and critic, 16 x 32, cartpole's one action), float32 and bf16,
-    1 and 2 threads, each against the plain update of the same sizes and threads: rows update/cpu/<variant>/<n>t,
+    1 and 2 threads, each against the plain update of the same sizes and threads: rows update/cpu/<variant>/<n>t;
+    `--cpu-experiment cpu_best` reads another preset's sizes and behaviour (rows update/cpu_best/...), and
+    `--cpu-models dreamer_v3_cpu` also times each variant with that world model: rows
+    update/<experiment>/<variant>/<model>/<n>t, a ratio to the preset's own model (model=small) in the same
+    variant (objective, precision) and threads,
     (f) `--parts run_cpu`: a real experiment=cpu run of 10k env steps (5k prefill + 300 updates), its wall time
     split into collect / update / evaluate / log / other: rows run/cpu_10k/<phase> (`--run-repeats` runs).
 
 Updates are timed round-robin (each repeat times every variant once), so load from other processes on a
-shared CPU hits all variants alike. A variant is `objective[:precision][:compile]`, e.g. `btrl:bf16:compile`;
+shared CPU hits all variants alike; `ratio_paired` is the median of the per-repeat ratios, each repeat's pair
+timed back to back. A variant is `objective[:precision][:compile]`, e.g. `btrl:bf16:compile`;
 `plain` is the baseline. Default: Dreamer v1 sizes, batch 50 x 50, 64 px, 2 threads, 1 warm-up + 3 repeats.
 `--quick`: small sizes, for a check that everything runs. `--device cuda` runs the updates on a GPU.
 """
@@ -19,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -29,7 +35,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch  # noqa: E402
-from _common import print_table, row, save_rows  # noqa: E402
+from _common import print_table, row, row_machine, save_rows, with_machine  # noqa: E402
 from bench_model import CONF, build, fake_batch  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
@@ -51,14 +57,46 @@ def build_agent(objective: str, size: str, image: int, action_dim: int, behavior
     return Agent(wm, instantiate(cfg)(feat_dim=wm.rssm.feat_dim, action_dim=action_dim), compile=compile)
 
 
-def _variant_update(variant: str, args: argparse.Namespace, data: dict) -> tuple[Callable[[], object], float]:
-    """(update function, seconds its first call took: the compile time, for compiled variants)."""
+def preset_config(experiment: str, overrides: list[str] = (), choices: bool = False):
+    """The composed config of `experiment=<experiment>` (+ overrides), as btrl-train composes it; with
+    `choices`, (config, the groups' chosen options: model, behavior, objective, ...)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        cfg = compose("config", overrides=[f"experiment={experiment}", *overrides], return_hydra_config=choices)
+    if not choices:
+        return cfg
+    picked = OmegaConf.to_container(cfg.hydra.runtime.choices)
+    del cfg.hydra
+    return cfg, picked
+
+
+def preset_agent(experiment: str, model: str, objective: str, action_dim: int, compile: bool = False) -> Agent:
+    """The agent `btrl-train experiment=<experiment> model=<model> objective=<objective>` builds: the preset's
+    behaviour and agent settings, with the preset's model settings (e.g. its KL balance) on top of the model's."""
+    from btrl.restore import build_agent as config_agent
+
+    torch.manual_seed(0)
+    cfg = preset_config(experiment, [f"model={model}", f"objective={objective}", f"agent.compile={compile}"])
+    return config_agent(cfg, action_dim)
+
+
+def _variant_update(variant: str, args: argparse.Namespace, data: dict, model: str | None = None
+                    ) -> tuple[Callable[[], object], float]:
+    """(update function, seconds its first call took: the compile time, for compiled variants).
+
+    `model`: a conf/model name, built in args.experiment's preset (the cpu_update part); None: args.size with
+    conf/behavior/dreamer_v1 (+ args.behavior)."""
     device = torch.device(args.device)
     parts = variant.split(":")
     objective = "dreamer" if parts[0] == "plain" else parts[0]
     precision = "bf16" if "bf16" in parts else "32"
-    agent = build_agent(objective, args.size, args.image, args.action_dim, args.behavior,
-                        compile="compile" in parts)
+    if model is None:
+        agent = build_agent(objective, args.size, args.image, args.action_dim, args.behavior,
+                            compile="compile" in parts)
+    else:
+        agent = preset_agent(args.experiment, built_model(model, args.quick), objective, args.action_dim,
+                             compile="compile" in parts)
     if parts[0] == "plain":
         agent, losses_fn = plain_update.plain_copy(agent), None  # plain losses, plain Adam
     else:
@@ -93,33 +131,59 @@ def native_variants(variants: list[str], device: str, emulated: bool = False) ->
 
 
 def update_rows(args: argparse.Namespace, prefix: str = "update/", suffix: str = "") -> list[dict]:
-    """Rows <prefix><variant><suffix> in s/update, ratios to <prefix>plain<suffix>."""
+    """Rows <prefix><variant><suffix> in s/update, ratios to <prefix>plain<suffix>.
+
+    With `args.models` (the cpu_update part: the preset's own model first), each variant is timed with each
+    model too: rows <prefix><variant>/<model><suffix> for the models after the first, each a ratio to the
+    first model's row of the same variant; `plain` is the first model's only."""
     torch.set_num_threads(args.threads)
     data = {k: v.to(args.device) for k, v in fake_batch(args.batch, args.length, args.image,
                                                         args.action_dim).items()}
-    updates, first_call = {}, {}
+    models = getattr(args, "models", None) or [None]
+    names, baselines = {}, {}  # (variant, model) -> row name, -> the key of its baseline
     for variant in native_variants(args.variants, args.device, args.emulated):
-        updates[variant], first_call[variant] = _variant_update(variant, args, data)
-        print(f"  built {variant}: first call {first_call[variant]:.1f} s", file=sys.stderr, flush=True)
+        for model in models:
+            if variant == "plain" and model != models[0]:
+                continue
+            key = (variant, model)
+            names[key] = prefix + variant.replace(":", "/") + ("" if model == models[0] else f"/{model}") + suffix
+            baselines[key] = (variant, models[0]) if model != models[0] else (
+                None if variant == "plain" else ("plain", models[0]))
+    updates, first_call = {}, {}
+    for key in names:
+        updates[key], first_call[key] = _variant_update(key[0], args, data, key[1])
+        print(f"  built {names[key]}: first call {first_call[key]:.1f} s", file=sys.stderr, flush=True)
     for _ in range(args.warmup - 1):
         for fn in updates.values():
             fn()
-    times = {v: [] for v in updates}
+    times = {key: [] for key in updates}
     for i in range(args.repeats):
-        for variant, fn in updates.items():  # round-robin: a burst of load hits every variant alike
+        for key, fn in updates.items():  # round-robin: a burst of load hits every variant alike
             start = time.perf_counter()
             fn()
-            times[variant].append(time.perf_counter() - start)
-        print(f"  repeat {i + 1}/{args.repeats}: " + ", ".join(f"{v} {t[-1]:.2f}s" for v, t in times.items()),
+            times[key].append(time.perf_counter() - start)
+        print(f"  repeat {i + 1}/{args.repeats}: " + ", ".join(f"{names[k]} {t[-1]:.2f}s" for k, t in times.items()),
               file=sys.stderr, flush=True)
     rows = []
-    for variant, samples in times.items():
-        name = prefix + variant.replace(":", "/") + suffix
-        base = None if variant == "plain" else f"{prefix}plain{suffix}"
-        r = row(name, samples, "s/update", base, times.get("plain") if base else None)
+    for key, samples in times.items():
+        base = baselines[key] if baselines[key] in times else None  # no plain timed: no ratio
+        r = row(names[key], samples, "s/update", base and names[base], base and times[base])
+        if base:
+            # Repeat i of a row and of its baseline ran back to back: their ratio cancels load that drifts over
+            # the run, which the ratio of medians (and its min-max over the baseline's median) does not.
+            paired = [t / b for t, b in zip(samples, times[base])]
+            r.update(ratio_paired=statistics.median(paired), ratio_paired_min=min(paired),
+                     ratio_paired_max=max(paired))
         r["updates_per_s"] = 1 / r["median"]
-        r["first_call_s"] = first_call[variant]
-        r.update(device=args.device, batch=f"{args.batch}x{args.length}", size=args.size, threads=args.threads)
+        r["first_call_s"] = first_call[key]
+        variant, model = key
+        parts = variant.split(":")
+        r.update(device=args.device, batch=f"{args.batch}x{args.length}",
+                 size=args.size if model is None else built_model(model, args.quick), threads=args.threads,
+                 objective="dreamer" if parts[0] == "plain" else parts[0],
+                 precision="bf16" if "bf16" in parts else "32", machine=row_machine(args.device))
+        if model is not None:
+            r.update(experiment=args.experiment, behavior=args.behavior_name)
         rows.append(r)
     return rows
 
@@ -164,26 +228,44 @@ def collect_rows(args: argparse.Namespace, counts: tuple[int, ...] = (1, 2), ste
 CPU_VARIANTS = ("plain", "dreamer", "btrl", "dreamer:bf16", "btrl:bf16", "cvrl:bf16")
 
 
+# --quick builds each model at its smoke-test size (the rows keep the asked model's name; `size` is the built one).
+QUICK_MODELS = {"dreamer_v1": "tiny", "small": "tiny", "dreamer_v3": "dreamer_v3_tiny",
+                "dreamer_v3_cpu": "dreamer_v3_tiny"}
+
+
+def built_model(model: str, quick: bool) -> str:
+    return QUICK_MODELS.get(model, model) if quick else model
+
+
 def cpu_update_args(args: argparse.Namespace, threads: int) -> argparse.Namespace:
-    """A copy of `args` with experiment=cpu's model size, batch and behaviour sizes, cartpole's action dim."""
-    cpu = OmegaConf.load(CONF / "experiment" / "cpu.yaml")
-    model = next(d["override /model"] for d in OmegaConf.to_container(cpu.defaults)
-                 if isinstance(d, dict) and "override /model" in d)
+    """A copy of `args` with --cpu-experiment's (default experiment=cpu) model, batch, behaviour and image size,
+    composed as btrl-train composes it, and cartpole's action dim. `models`: the preset's model, then
+    --cpu-models'."""
+    cfg, picked = preset_config(args.cpu_experiment, choices=True)
     out = argparse.Namespace(**vars(args))
-    out.size, out.batch, out.length = model, cpu.trainer.batch_size, cpu.trainer.batch_length
-    out.behavior, out.action_dim, out.threads = OmegaConf.to_container(cpu.behavior), 1, threads
-    out.variants = args.cpu_variants
+    out.experiment, out.behavior_name = args.cpu_experiment, picked["behavior"]
+    out.models = list(dict.fromkeys([picked["model"], *args.cpu_models]))
+    out.size, out.batch, out.length = picked["model"], cfg.trainer.batch_size, cfg.trainer.batch_length
+    out.image, out.action_dim, out.threads = cfg.env.size, 1, threads
+    out.behavior = OmegaConf.to_container(cfg.behavior)
+    out.variants = list(args.cpu_variants)
+    if "plain" in out.variants and out.behavior_name != "dreamer_v1":
+        # benchmarks/plain_update.py writes Dreamer v1's world model and behaviour losses only.
+        print(f"skipped plain: experiment={out.experiment} learns with behavior={out.behavior_name}, and the plain "
+              "update is Dreamer v1's (benchmarks/plain_update.py)", flush=True)
+        out.variants.remove("plain")
     if args.quick:
-        out.size, out.batch, out.length = "tiny", 4, 8
+        out.size, out.batch, out.length = built_model(out.size, True), 4, 8
     return out
 
 
 def cpu_update_rows(args: argparse.Namespace) -> list[dict]:
-    """update/cpu/<variant>/<n>t rows for n in --cpu-threads, each with its own plain baseline."""
+    """update/<experiment>/<variant>[/<model>]/<n>t rows for n in --cpu-threads, each with its own baseline."""
     rows = []
     for threads in args.cpu_threads:
-        print(f"experiment=cpu update, {threads} thread(s)", file=sys.stderr, flush=True)
-        rows += update_rows(cpu_update_args(args, threads), prefix="update/cpu/", suffix=f"/{threads}t")
+        print(f"experiment={args.cpu_experiment} update, {threads} thread(s)", file=sys.stderr, flush=True)
+        rows += update_rows(cpu_update_args(args, threads), prefix=f"update/{args.cpu_experiment}/",
+                            suffix=f"/{threads}t")
     return rows
 
 
@@ -271,9 +353,12 @@ def _print_summary(rows: list[dict]) -> None:
     """Ratios with their spread, and the speed goals."""
     for r in rows:
         if r["name"].startswith("update/") and r["ratio"] is not None:
-            print(f"{r['name']:28s} ratio to plain: median {r['ratio']:.3f} "
+            print(f"{r['name']:28s} ratio to {r['baseline']}: median {r['ratio']:.3f} "
                   f"(min {r['ratio_min']:.3f}, max {r['ratio_max']:.3f}); {r['updates_per_s']:.3f} updates/s; "
                   f"first call {r['first_call_s']:.1f} s")
+            if "ratio_paired" in r:
+                print(f"{'':28s} per-repeat ratio: median {r['ratio_paired']:.3f} "
+                      f"(min {r['ratio_paired_min']:.3f}, max {r['ratio_paired_max']:.3f}), {r['n']} repeats")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -286,6 +371,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--cpu-variants", nargs="+", default=list(CPU_VARIANTS),
                         help="variants of --parts cpu_update")
     parser.add_argument("--cpu-threads", type=int, nargs="+", default=[1, 2], help="threads of --parts cpu_update")
+    parser.add_argument("--cpu-experiment", default="cpu", metavar="PRESET",
+                        help="the preset (conf/experiment) whose model, batch and behaviour --parts cpu_update "
+                             "times, e.g. cpu_best; its rows are update/<PRESET>/...")
+    parser.add_argument("--cpu-models", nargs="*", default=[], metavar="MODEL",
+                        help="conf/model names --parts cpu_update also times each variant with (e.g. "
+                             "dreamer_v3_cpu), each a ratio to the preset's own model in the same variant")
     parser.add_argument("--run-repeats", type=int, default=1, help="runs of --parts run_cpu")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1, help="untimed calls per variant (>= 1, the first)")
@@ -321,6 +412,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows += cpu_update_rows(args)
     if "run_cpu" in args.parts:
         rows += run_cpu_rows(args)
+    with_machine(rows)
     print_table(rows)
     _print_summary(rows)
     if not args.no_save and not args.quick:

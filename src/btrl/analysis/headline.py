@@ -101,7 +101,8 @@ def table_headline(res) -> str:
         s = _state_r2(res, variant, updates)
         return f"{s['mean']:.2f} ({s['min']:.2f}–{s['max']:.2f}, {s['seeds']} seeds)"
 
-    speed = {r["name"]: r for r in res["speed"]["rows"]}
+    # The Xeon's rows: a bench on another machine adds rows of the same names beside them.
+    speed = {r["name"]: r for r in res["speed"]["rows"] if r.get("machine") == "AMX Xeon"}
     goal = learncheck.GOAL * res.random_mean("none")
     rows = [
         ("Does it learn clean cartpole on a CPU (≥ " + f"{goal:.1f}, 3× random)?",

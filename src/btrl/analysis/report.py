@@ -290,15 +290,28 @@ def table_background_contrast(res: Results) -> str:
     return "\n".join(lines)
 
 
-def table_speed(res: Results, prefix: str = "update/", exclude: str = "") -> str:
-    """Benchmark rows whose name starts with `prefix` (and with none of `exclude`'s prefixes): median, min–max,
-    and the ratio to their baseline."""
+def _machine_speed_rows(res: Results, prefix: str, machine: str | None, exclude: str = "") -> list[dict]:
+    """speed.json's rows named `prefix`* (none of `exclude`'s prefixes) measured on `machine` (underscores read as
+    spaces: `machine=AMX_Xeon`; None: any). Rows of one name from two machines need `machine` to pick one."""
+    want = None if machine is None else machine.replace("_", " ")
+    skip = tuple(_split(exclude))
+    rows = [r for r in res["speed"]["rows"] if r["name"].startswith(prefix)
+            and not (skip and r["name"].startswith(skip)) and (want is None or r.get("machine") == want)]
+    seen: dict[str, str | None] = {}
+    for r in rows:
+        if r["name"] in seen:
+            raise ValueError(f"results/speed.json has {r['name']} from {seen[r['name']]!r} and "
+                             f"{r.get('machine')!r}: give the table machine=<one of them>")
+        seen[r["name"]] = r.get("machine")
+    return rows
+
+
+def table_speed(res: Results, prefix: str = "update/", exclude: str = "", machine: str | None = None) -> str:
+    """Benchmark rows whose name starts with `prefix` (and with none of `exclude`'s prefixes), of `machine`:
+    median, min–max, and the ratio to their baseline."""
     lines = ["| row | median | min–max | unit | ratio to baseline (min–max) | baseline |",
              "|---|---|---|---|---|---|"]
-    skip = tuple(_split(exclude))
-    for r in res["speed"]["rows"]:
-        if not r["name"].startswith(prefix) or (skip and r["name"].startswith(skip)):
-            continue
+    for r in _machine_speed_rows(res, prefix, machine, exclude):
         digits = 3 if r["median"] < 10 else 1
         ratio = "1" if r.get("baseline") is None else f"{r['ratio']:.3g}"
         if r.get("ratio_min") is not None and r.get("baseline") is not None:
@@ -308,10 +321,11 @@ def table_speed(res: Results, prefix: str = "update/", exclude: str = "") -> str
     return "\n".join(lines)
 
 
-def _speed_rows(res: Results, prefix: str) -> dict[str, dict]:
-    rows = {r["name"]: r for r in res["speed"]["rows"] if r["name"].startswith(prefix)}
+def _speed_rows(res: Results, prefix: str, machine: str | None = None) -> dict[str, dict]:
+    rows = {r["name"]: r for r in _machine_speed_rows(res, prefix, machine)}
     if not rows:
-        raise ValueError(f"no rows named {prefix}* in results/speed.json")
+        raise ValueError(f"no rows named {prefix}* in results/speed.json"
+                         + ("" if machine is None else f" from machine {machine.replace('_', ' ')!r}"))
     return rows
 
 
@@ -322,9 +336,9 @@ def _ratio(r: dict | None) -> str:
     return f"{r['ratio']:.2f}{spread}"
 
 
-def table_speed_threads(res: Results, prefix: str = "update/cpu/") -> str:
+def table_speed_threads(res: Results, prefix: str = "update/cpu/", machine: str | None = None) -> str:
     """The `experiment=cpu` update at 1 and 2 torch threads side by side (rows `<prefix><variant>/<n>t`)."""
-    rows = _speed_rows(res, prefix)
+    rows = _speed_rows(res, prefix, machine)
     variants = list(dict.fromkeys(name.rsplit("/", 1)[0] for name in rows))
     lines = ["| row | 1 thread: s / update | ratio to plain (min–max) | 2 threads: s / update "
              "| ratio to plain (min–max) |", "|---|---|---|---|---|"]
@@ -338,9 +352,9 @@ def table_speed_threads(res: Results, prefix: str = "update/cpu/") -> str:
     return "\n".join(lines)
 
 
-def table_speed_model(res: Results, prefix: str = "model/") -> str:
+def table_speed_model(res: Results, prefix: str = "model/", machine: str | None = None) -> str:
     """The world-model update per size (rows `<prefix><size>/<objective>`), as a ratio to Dreamer's."""
-    rows = _speed_rows(res, prefix)
+    rows = _speed_rows(res, prefix, machine)
     keys = [name.removeprefix(prefix).split("/") for name in rows]
     sizes, objectives = list(dict.fromkeys(k[0] for k in keys)), list(dict.fromkeys(k[1] for k in keys))
     lines = ["| size | " + " | ".join(f"{o}: s / update" for o in objectives) + " |",
@@ -355,9 +369,9 @@ def table_speed_model(res: Results, prefix: str = "model/") -> str:
     return "\n".join(lines)
 
 
-def table_speed_env(res: Results, prefix: str = "env/") -> str:
+def table_speed_env(res: Results, prefix: str = "env/", machine: str | None = None) -> str:
     """Agent frames/s per task: clean, natural and dm_control's default render, with their ratios."""
-    rows = _speed_rows(res, prefix)
+    rows = _speed_rows(res, prefix, machine)
     tasks = list(dict.fromkeys(name.removeprefix(prefix).split("/")[0] for name in rows))
     lines = ["| task | clean frames/s | natural frames/s | natural / clean (min–max) "
              "| dm_control default frames/s | clean / default (min–max) |", "|---|---|---|---|---|---|"]
@@ -367,6 +381,24 @@ def table_speed_env(res: Results, prefix: str = "env/") -> str:
         fps = ["–" if r is None else f"{r['median']:.{0 if r['median'] >= 100 else 1}f}"
                for r in (clean, natural, plain)]
         lines.append(f"| {t} | {fps[0]} | {fps[1]} | {_ratio(natural)} | {fps[2]} | {_ratio(clean)} |")
+    return "\n".join(lines)
+
+
+def table_speed_world_model(res: Results, prefix: str = "update/cpu_best/", machine: str | None = None) -> str:
+    """The full update per world model (rows `<prefix><variant>[/<model>]/<n>t` of `bench_all.py --cpu-models`):
+    what ran (model, behaviour, batch, precision, threads, machine, repeats), seconds, and the ratio to the
+    preset's own model: of the medians, and the median of the per-repeat ratios (each pair timed back to back)."""
+    rows = _speed_rows(res, prefix, machine)
+    lines = ["| row | model | behaviour | batch | precision | threads | machine | repeats | s / update (min–max) "
+             "| ratio of medians (min–max) | per-repeat ratio (min–max) |", "|---" * 11 + "|"]
+    for r in rows.values():
+        paired = "1" if r.get("baseline") is None else "–" if r.get("ratio_paired") is None else (
+            f"{r['ratio_paired']:.2f} ({r['ratio_paired_min']:.2f}–{r['ratio_paired_max']:.2f})")
+        precision = "float32" if r.get("precision") == "32" else r.get("precision", "–")
+        lines.append(f"| {r['name']} | {r.get('size', '–')} | {r.get('behavior', '–')} "
+                     f"| {r.get('batch', '–').replace('x', ' × ')} | {precision} | {r.get('threads', '–')} "
+                     f"| {r.get('machine', '–')} | {r['n']} | {r['median']:.2f} ({r['min']:.2f}–{r['max']:.2f}) "
+                     f"| {'1' if r.get('baseline') is None else _ratio(r)} | {paired} |")
     return "\n".join(lines)
 
 
@@ -500,6 +532,7 @@ TABLES: dict[str, Callable[..., str]] = {
     "speed_threads": table_speed_threads,
     "speed_model": table_speed_model,
     "speed_env": table_speed_env,
+    "speed_world_model": table_speed_world_model,
     "learn_check_seeds": table_learn_check_seeds,
     "learn_check_policies": table_learn_check_policies,
     "swingup_probe": table_swingup_probe,
