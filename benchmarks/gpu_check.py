@@ -1,7 +1,8 @@
 """`make gpu-check`: what a GPU owner needs to know about btrl on this machine, in one run (<= 6 min on an H100).
 
 Prints and saves results/gpu_check.json: the machine (device, GPU, driver, GL renderer); updates/s of the real
-Trainer.update at batch 50 x 50 for dreamer, cvrl, btrl and btrl_r2 in fp32, bf16 and compiled (agent.compile);
+Trainer.update at batch 50 x 50 for dreamer, cvrl, btrl and btrl_r2 in fp32, bf16 and compiled (agent.compile),
+and of the DreamerV3 presets (experiment=dreamer_v3, r2dreamer: the v3 world model, batch 16 x 64) in bf16;
 host syncs per non-logging update; env frames/s with clean and natural backgrounds; a 20k-env-step run of the
 main job (full size, natural cheetah_run) with its phase split and the time it projects for 1M env steps.
 
@@ -29,6 +30,10 @@ from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
 
 OBJECTIVES = ("dreamer", "cvrl", "btrl", "btrl_r2")
 VARIANTS = ("fp32", "bf16", "compile")
+# Presets timed besides the objectives, in bf16: the DreamerV3 world model at its S size. --dry: the tiny v3 model.
+PRESETS = ("dreamer_v3", "r2dreamer")
+DRY_PRESETS = {"dreamer_v3": ["model=dreamer_v3_tiny", "behavior=dreamer_v3", "objective=dreamer"],
+               "r2dreamer": ["model=dreamer_v3_tiny", "behavior=dreamer_v3", "objective=btrl_r2"]}
 ACTION_DIM = 6  # cheetah_run's
 # Ops that copy a device value to the host: each one waits for the device to finish (a host sync on CUDA).
 SYNC_OPS = {torch.ops.aten._local_scalar_dense.default, torch.ops.aten.item.default}
@@ -91,7 +96,7 @@ def compose(overrides: list[str]):
     return check_overrides(overrides)
 
 
-def update_trainer(objective: str, variant: str, device: torch.device, base: list[str]):
+def update_trainer(overrides: list[str], variant: str, device: torch.device):
     """A Trainer whose `update()` is the run's (sample, autocast, one backward, clip, fused Adam, skip on the
     device), on a fixed replay-shaped batch."""
     from bench_model import fake_batch
@@ -99,7 +104,7 @@ def update_trainer(objective: str, variant: str, device: torch.device, base: lis
     from btrl.restore import build_agent
     from btrl.trainer import Trainer
 
-    cfg = compose(base + [f"objective={objective}"])
+    cfg = compose(overrides)
     torch.manual_seed(0)
     agent = build_agent(cfg, ACTION_DIM)
     if variant == "compile":
@@ -116,49 +121,53 @@ def update_trainer(objective: str, variant: str, device: torch.device, base: lis
 
 
 def update_rows(args: argparse.Namespace, device: torch.device) -> list[dict]:
-    """update/<objective>/<variant>: seconds per update (updates/s beside), first call (compile) and host syncs."""
+    """update/<objective>/<variant> and update/<preset>/bf16: seconds per update (updates/s beside), first call
+    (compile) and host syncs."""
     import warnings
 
+    jobs = [(f"update/{objective}/{variant}", args.base + [f"objective={objective}"], variant)
+            for objective in args.objectives for variant in args.variants
+            if not (variant == "compile" and args.compile_objectives and objective not in args.compile_objectives)]
+    for preset in args.presets:
+        overrides = args.base + DRY_PRESETS[preset] if args.dry else [f"experiment={preset}", "task=cheetah_run"]
+        jobs.append((f"update/{preset}/bf16", overrides, "bf16"))
     rows = []
-    for objective in args.objectives:
-        for variant in args.variants:
-            if variant == "compile" and args.compile_objectives and objective not in args.compile_objectives:
-                continue
-            trainer = update_trainer(objective, variant, device, args.base)
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                start = time.perf_counter()
-                trainer.update()  # the first call: compiles, creates the Adam state
-                _sync(device)
-                first_call = time.perf_counter() - start
-                for _ in range(args.warmup - 1):
-                    trainer.update()
-            # MaybeCompiled's warning when a compiled step fell back to eager (forward or backward).
-            fallbacks = [str(w.message) for w in caught if str(w.message).startswith("btrl: torch.compile of")]
-            syncs = None
-            if variant != "compile":  # a dispatch mode runs compiled graphs differently: counted eagerly only
-                with CountSyncs() as counter:
-                    trainer.update()
-                syncs = counter.count
+    for name, overrides, variant in jobs:
+        trainer = update_trainer(overrides, variant, device)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            start = time.perf_counter()
+            trainer.update()  # the first call: compiles, creates the Adam state
             _sync(device)
-            samples = []
-            for _ in range(args.repeats):
-                start = time.perf_counter()
-                for _ in range(args.updates):
-                    trainer.update()
-                _sync(device)
-                samples.append((time.perf_counter() - start) / args.updates)
-            trainer._sync_health(check=False)
-            r = row(f"update/{objective}/{variant}", samples, "s/update")
-            r.update(updates_per_s=1 / r["median"], first_call_s=first_call, host_syncs_per_update=syncs,
-                     precision=trainer.precision, compile_fallbacks=fallbacks, skipped=trainer._skipped,
-                     batch=f"{trainer.batch_size}x{trainer.batch_length}")
-            rows.append(r)
-            print(f"  {r['name']}: {r['updates_per_s']:.2f} updates/s, first call {first_call:.1f} s, "
-                  f"host syncs/update {syncs}" + "".join(f"; {m}" for m in fallbacks), flush=True)
-            del trainer
-            if device.type == "cuda":
-                torch.cuda.empty_cache()
+            first_call = time.perf_counter() - start
+            for _ in range(args.warmup - 1):
+                trainer.update()
+        # MaybeCompiled's warning when a compiled step fell back to eager (forward or backward).
+        fallbacks = [str(w.message) for w in caught if str(w.message).startswith("btrl: torch.compile of")]
+        syncs = None
+        if variant != "compile":  # a dispatch mode runs compiled graphs differently: counted eagerly only
+            with CountSyncs() as counter:
+                trainer.update()
+            syncs = counter.count
+        _sync(device)
+        samples = []
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            for _ in range(args.updates):
+                trainer.update()
+            _sync(device)
+            samples.append((time.perf_counter() - start) / args.updates)
+        trainer._sync_health(check=False)
+        r = row(name, samples, "s/update")
+        r.update(updates_per_s=1 / r["median"], first_call_s=first_call, host_syncs_per_update=syncs,
+                 precision=trainer.precision, compile_fallbacks=fallbacks, skipped=trainer._skipped,
+                 batch=f"{trainer.batch_size}x{trainer.batch_length}")
+        rows.append(r)
+        print(f"  {r['name']}: {r['updates_per_s']:.2f} updates/s, first call {first_call:.1f} s, "
+              f"host syncs/update {syncs}" + "".join(f"; {m}" for m in fallbacks), flush=True)
+        del trainer
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
     return rows
 
 
@@ -205,6 +214,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--device", default=None, help="default: cuda (cpu with --dry)")
     parser.add_argument("--objectives", nargs="+", default=list(OBJECTIVES))
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--presets", nargs="*", default=list(PRESETS), choices=PRESETS,
+                        help="presets whose update is timed in bf16 too (none: a bare --presets)")
     parser.add_argument("--updates", type=int, default=None, help="updates per timed repeat")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=3, help="untimed updates per variant (>= 1)")

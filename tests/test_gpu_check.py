@@ -28,6 +28,7 @@ def test_dry_gpu_check_reports_the_machine_updates_syncs_env_and_a_projected_run
     assert info["gl_renderer"] and not info["gl_renderer"].startswith("unknown")
     rows = {r["name"]: r for r in saved["rows"]}
     updates = [f"update/{o}/{v}" for o in ("dreamer", "btrl_r2") for v in ("fp32", "bf16")]
+    updates += ["update/dreamer_v3/bf16", "update/r2dreamer/bf16"]  # the DreamerV3 presets, on the tiny v3 model
     assert [n for n in rows if n.startswith("update/")] == updates
     for name in updates:
         assert rows[name]["updates_per_s"] > 0 and rows[name]["host_syncs_per_update"] == 0, name
@@ -50,4 +51,5 @@ def test_dry_defaults_stay_small_and_leave_results_alone():
     full = gpu_check.parse_args([])
     assert full.device == "cuda" and full.objectives == ["dreamer", "cvrl", "btrl", "btrl_r2"]
     assert full.variants == ["fp32", "bf16", "compile"] and full.run_steps == 20_000
+    assert full.presets == ["dreamer_v3", "r2dreamer"]
     assert "experiment=smoke" not in full.base + full.run_base and "background=builtin" in full.run_base

@@ -40,12 +40,17 @@ class CategoricalState(LatentState):
         return (log_q.exp() * (log_q - log_p)).sum(-1)
 
     def mode(self) -> CategoricalState:
-        index = self.logits.argmax(-1)
-        one_hot = F.one_hot(index, self.logits.shape[-1]).to(self.stoch.dtype)
+        one_hot = _one_hot(self.logits.argmax(-1), self.logits).to(self.stoch.dtype)
         return CategoricalState(self.logits, one_hot.flatten(-2), self.deter)
 
     def expectation(self) -> CategoricalState:
         return CategoricalState(self.logits, self.probs.to(self.stoch.dtype).flatten(-2), self.deter)
+
+
+def _one_hot(index: Tensor, like: Tensor) -> Tensor:
+    """One-hot (..., C) of index (...) in like's dtype: a scatter, because F.one_hot checks the index range on
+    the host (a device sync per call on a GPU)."""
+    return torch.zeros_like(like, dtype=torch.float32).scatter_(-1, index.unsqueeze(-1), 1.0)
 
 
 def straight_through_sample(logits: Tensor, gumbel: Tensor) -> Tensor:
@@ -54,7 +59,7 @@ def straight_through_sample(logits: Tensor, gumbel: Tensor) -> Tensor:
     The forward value is exactly one-hot; d(sample)/d(logits) = d(softmax(logits))/d(logits).
     """
     probs = logits.float().softmax(-1)
-    one_hot = F.one_hot((logits.float() + gumbel).argmax(-1), logits.shape[-1]).to(probs.dtype)
+    one_hot = _one_hot((logits.float() + gumbel).argmax(-1), logits)
     return one_hot + (probs - probs.detach())  # the bracket is exactly 0: the value stays exactly one-hot
 
 
