@@ -75,7 +75,7 @@ bench:
 bench-cpu:
 	$(PY) benchmarks/bench_all.py --parts cpu_update run_cpu --repeats 5
 
-# What a GPU owner needs, in one run (<= 6 min on an H100): results/gpu_check.json. DRY=1: tiny sizes on the CPU
+# What a GPU owner needs, in one run (<= 7 min on an H100): results/gpu_check.json. DRY=1: tiny sizes on the CPU
 # (<= 3 min), saved to a temporary file.
 gpu-check:
 	$(PY) benchmarks/gpu_check.py $(if $(DRY),--dry)

@@ -1,4 +1,4 @@
-"""`make gpu-check`: what a GPU owner needs to know about btrl on this machine, in one run (<= 6 min on an H100).
+"""`make gpu-check`: what a GPU owner needs to know about btrl on this machine, in one run (<= 7 min on an H100).
 
 Prints and saves results/gpu_check.json: the machine (device, GPU, driver, GL renderer); updates/s of the real
 Trainer.update at batch 50 x 50 for dreamer, cvrl, btrl and btrl_r2 in fp32, bf16 and compiled (agent.compile),

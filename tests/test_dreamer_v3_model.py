@@ -450,3 +450,66 @@ def test_restore_run_rebuilds_the_v3_agent_with_its_checkpoint(v3_run):
     assert set(state) == set(saved)
     for name, value in saved.items():
         assert torch.equal(state[name], value), name
+
+
+# ------------------------------------------------------------------------------------------ episode starts when acting
+def test_a_single_filter_step_restarts_an_episode_from_the_learned_start():
+    """obs_step(is_first): the env that starts an episode filters from initial() with a zero previous action,
+    whatever its previous state; the other env keeps its own."""
+    rssm = _rssm()
+    with torch.no_grad():
+        rssm.init_deter.normal_()
+    prev = CategoricalState(torch.randn(2, L, C), torch.rand(2, L * C), torch.randn(2, D))
+    embed, action = torch.randn(2, 12), torch.randn(2, 2)
+    _, prior = rssm.obs_step(prev, action, embed, is_first=torch.tensor([True, False]))
+    start = rssm.initial(2)
+    zero = torch.zeros(1, L, C)
+    expected_first = rssm.prior_step(start.stoch[:1], start.deter[:1], torch.zeros(1, 2), zero)
+    expected_other = rssm.prior_step(prev.stoch[1:], prev.deter[1:], action[1:], zero)
+    torch.testing.assert_close(prior.deter[:1], expected_first.deter)  # deter does not depend on the draw
+    torch.testing.assert_close(prior.deter[1:], expected_other.deter)
+
+
+def test_the_collector_puts_a_finished_env_back_in_the_learned_start():
+    """Two envs, the first one's episode ends: its latent and previous action become the agent's initial state
+    (the learned start, not zeros), the second env's stay as they were."""
+    from btrl.agent import Agent
+    from btrl.behavior import DreamerV3Behavior
+    from btrl.collect import Collector
+
+    world_model = _tiny_world_model()
+    with torch.no_grad():
+        world_model.rssm.init_deter.normal_()
+    behavior = DreamerV3Behavior(world_model.feat_dim, 2, actor_units=8, actor_layers=1, critic_units=8,
+                                 critic_layers=1, bins=15)
+    agent = Agent(world_model, behavior)
+    collector = Collector.__new__(Collector)  # only the state bookkeeping, no envs
+    collector.agent, collector.device, collector.num_envs = agent, torch.device("cpu"), 2
+    old = CategoricalState(torch.randn(2, L, C), torch.rand(2, L * C), torch.randn(2, D))
+    old_action = torch.randn(2, 2)
+    collector._state = (old, old_action)
+    collector._reset_state(np.array([True, False]))
+    latent, action = collector._state
+    start, zeros = agent.initial_state(2, torch.device("cpu"))
+    assert not torch.equal(start.deter, torch.zeros_like(start.deter))  # a learned start, not zeros
+    for name in ("logits", "stoch", "deter"):
+        torch.testing.assert_close(getattr(latent, name)[0], getattr(start, name)[0])
+        torch.testing.assert_close(getattr(latent, name)[1], getattr(old, name)[1])
+    torch.testing.assert_close(action, torch.stack([zeros[0], old_action[1]]))
+    assert not latent.deter.requires_grad  # the acting state carries no autograd graph
+
+
+def test_no_unimix_keeps_the_kl_and_entropy_finite():
+    """unimix=0 uses the raw log-probabilities: a class at probability ~e^-120 must not turn KL or entropy nan."""
+    raw = torch.tensor([[[0.0, -120.0, 0.0, 0.0]] * L])  # (1, L, C)
+    q, p = _state(raw, unimix=0.0), _state(torch.zeros(1, L, C), unimix=0.0)
+    assert torch.isfinite(q.kl(p)).all() and torch.isfinite(q.entropy()).all()
+    torch.testing.assert_close(q.kl(p), torch.full((1,), L * (np.log(4) - np.log(3))), rtol=1e-5, atol=1e-5)
+
+
+def test_the_reward_head_prediction_from_logits_is_its_forward():
+    head = TwoHotHead(8, 16, 1, 15, "symlog")
+    with torch.no_grad():
+        head.net[-1].weight.normal_()
+    feat = torch.randn(5, 8)
+    torch.testing.assert_close(head.predict(head.logits(feat)), head(feat))

@@ -2,7 +2,8 @@
 # DreamerV3 (Hafner et al. 2023) at its small size, on a GPU: its world model (model=dreamer_v3), its behaviour
 # (behavior=dreamer_v3), its optimiser settings and batch, with Dreamer's pixel reconstruction.
 #   btrl-train experiment=dreamer_v3 task=cartpole_swingup       (natural backgrounds, the default; clean: background=none)
-# What differs from the paper: Adam, not LaProp with adaptive gradient clipping; no continuation head.
+# What differs from the 2023 paper's code: no continuation head (DMC has no terminals). (Adam is the paper's; the
+# LaProp and adaptive clipping of later DreamerV3 versions are not here.)
 defaults:
   - override /model: dreamer_v3
   - override /behavior: dreamer_v3
@@ -25,10 +26,12 @@ behavior:
   critic_units: 512
   critic_layers: 2
   eval_policy: sample # DreamerV3 evaluates a policy sample
+  actor_grad: backprop  # the 2023 paper's for continuous actions (actor_grad_cont); btrl's default is HEAD's reinforce
 trainer:
   steps: 500000
   batch_size: 16
   batch_length: 64
   # DreamerV3's train ratio 512 (replayed steps per policy step) at action repeat 2: 256 replayed frames per env
-  # frame, i.e. one 16 × 64 update per 4 env frames.
+  # frame, i.e. one 16 × 64 update per 4 env frames, interleaved with collection as DreamerV3 does.
   train_ratio: 0.25
+  train_every: 4

@@ -127,6 +127,7 @@ class Agent(nn.Module):
         metrics["loss/critic"] = critic_loss.detach()
         return {"actor": actor_loss, "critic": critic_loss}, metrics
 
+    @torch.no_grad()
     def initial_state(self, batch_size: int, device: torch.device) -> tuple:
         """Recurrent state of the policy before an episode's first observation."""
         zeros = torch.zeros(batch_size, self.world_model.action_dim, device=device)

@@ -7,6 +7,8 @@ replay's format (see `Collector.step`).
 
 from __future__ import annotations
 
+import dataclasses
+
 import functools
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -82,10 +84,18 @@ class Collector:
         return episode
 
     def _reset_state(self, done: np.ndarray) -> None:
-        """Zero the policy state of the envs that start a new episode (the agent's initial state is zeros)."""
-        keep = torch.as_tensor(~done, dtype=torch.float32, device=self.device)[:, None]  # (N, 1)
+        """Put the envs that start a new episode back in the agent's initial state (zeros for Dreamer v1's model,
+        the learned start for DreamerV3's), as training's filter does at is_first."""
+        done_t = torch.as_tensor(done, device=self.device)  # (N,)
         latent, prev_action = self._state
-        self._state = (latent._map(lambda x: x * keep), prev_action * keep)
+        fresh_latent, fresh_action = self.agent.initial_state(self.num_envs, self.device)
+
+        def reset(old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+            return torch.where(done_t.view(-1, *[1] * (old.dim() - 1)), new.to(old.dtype), old)
+
+        latent = type(latent)(*(reset(getattr(latent, f.name), getattr(fresh_latent, f.name))
+                                for f in dataclasses.fields(latent)))
+        self._state = (latent, reset(prev_action, fresh_action))
 
     def step(self, random_action: bool = False) -> list[dict[str, np.ndarray]]:
         """One step of every env; returns the episodes that ended in it, in the replay's format.

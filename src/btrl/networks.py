@@ -204,8 +204,8 @@ class TwoHotHead(nn.Module):
         if bins < 2:
             raise ConfigError(f"bins must be at least 2, got {bins}")
         if twohot not in CRITIC_TWOHOTS:
-            raise ConfigError(f"the two-hot layout (critic_twohot) must be one of {', '.join(CRITIC_TWOHOTS)}, "
-                              f"got {twohot!r}")
+            raise ConfigError(f"the two-hot layout (behavior.critic_twohot) must be one of "
+                              f"{', '.join(CRITIC_TWOHOTS)}, got {twohot!r}")
         self.twohot = twohot
         # Zero output layer: uniform probabilities, and a prediction of exactly 0 by symmetry (outscale 0.0).
         self.net = norm_mlp(feat_dim, bins, units, layers, out_scale=0.0)
@@ -225,7 +225,11 @@ class TwoHotHead(nn.Module):
 
     def forward(self, feat: Tensor) -> Tensor:
         """Value of feat (..., F) -> (...): the expected bin, through symexp for symlog bins."""
-        probs = self.logits(feat).softmax(-1)
+        return self.predict(self.logits(feat))
+
+    def predict(self, logits: Tensor) -> Tensor:
+        """The prediction (...) of logits (..., K) over the bins (what forward returns)."""
+        probs = logits.softmax(-1)
         # Summed from the middle outwards, so uniform probabilities over symmetric bins give exactly 0
         # (a plain left-to-right sum leaves ~1e-7; HEAD outs.TwoHot.pred).
         half, odd = divmod(len(self.bins), 2)
@@ -266,7 +270,7 @@ class NormConvEncoder(nn.Module):
         channels = [in_channels, depth, 2 * depth, 4 * depth, 8 * depth]
         layers: list[nn.Module] = []
         for c_in, c_out in itertools.pairwise(channels):
-            # No bias: the norm right after removes it.
+            # No bias, as DreamerV3's convolutions before a norm (the norm's own shift stands in for it).
             layers += [nn.Conv2d(c_in, c_out, 4, stride=2, padding=1, bias=False), ChannelNorm(c_out), nn.SiLU()]
         self.net = nn.Sequential(*layers)
         self.in_channels, self.size = in_channels, size
@@ -325,6 +329,7 @@ class LayerNormGRUCell(nn.Module):
         self.input_size, self.hidden_size, self.update_bias = input_size, hidden_size, update_bias
 
     def forward(self, x: Tensor, h: Tensor) -> Tensor:
+        """The next state (N, H) from input x (N, I) and state h (N, H)."""
         parts = self.norm(self.linear(torch.cat([x, h], -1)))  # (N, 3H)
         reset, cand, update = parts.chunk(3, -1)
         reset = torch.sigmoid(reset)

@@ -18,7 +18,7 @@ from btrl.networks import MLP
 from btrl.objectives.base import Objective, check_target
 
 if TYPE_CHECKING:
-    from btrl.world_model.rssm import RSSMState
+    from btrl.world_model.rssm import LatentState
 
 FLOORS = ("relative", "absolute")
 
@@ -102,8 +102,8 @@ class BarlowTwinsObjective(Objective):
             self.feat_proj = MLP(feat_dim, proj_dim, proj_units, proj_layers)
         self._last_c: Tensor | None = None
 
-    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
-             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, obs: Tensor, embed: Tensor, post: LatentState,
+             prior: LatentState) -> tuple[Tensor, dict[str, Tensor]]:
         """Barlow Twins loss; metrics: objective/on_diag, objective/off_diag."""
         self._check(obs, embed, post, prior)
         feat = (post if self.target == "posterior" else prior).feat  # (B, T, F)

@@ -11,7 +11,7 @@ from torch import Tensor, nn
 from btrl.errors import ConfigError
 
 if TYPE_CHECKING:  # objectives read states, they never build them: no import of the world model package
-    from btrl.world_model.rssm import RSSMState
+    from btrl.world_model.rssm import LatentState
 
 TARGETS = ("posterior", "prior")
 NETWORKS = ("v1", "v3")
@@ -45,7 +45,7 @@ class Objective(nn.Module):
         # Set by `recording()` on logging steps: the next loss() keeps what images() needs.
         self.record_images = False
 
-    def _check(self, obs: Tensor, embed: Tensor, post: RSSMState, prior: RSSMState) -> tuple[int, int]:
+    def _check(self, obs: Tensor, embed: Tensor, post: LatentState, prior: LatentState) -> tuple[int, int]:
         """Assert the shared input shapes and return (B, T)."""
         B, T = obs.shape[:2]
         assert obs.shape == (B, T, *self.obs_shape), obs.shape
@@ -55,8 +55,8 @@ class Objective(nn.Module):
             assert state.deter.shape[-1] + state.stoch.shape[-1] == self.feat_dim, state.deter.shape
         return B, T
 
-    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
-             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, obs: Tensor, embed: Tensor, post: LatentState,
+             prior: LatentState) -> tuple[Tensor, dict[str, Tensor]]:
         """obs (B, T, C, H, W) in [-0.5, 0.5], embed (B, T, E), post/prior states (B, T, ...) -> (loss, metrics)."""
         raise NotImplementedError
 
@@ -92,8 +92,8 @@ class NoObjective(Objective):
                  weight: float = 0.0, networks: str = "v1") -> None:
         super().__init__(embed_dim, feat_dim, obs_shape, weight=weight, networks=networks)
 
-    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
-             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, obs: Tensor, embed: Tensor, post: LatentState,
+             prior: LatentState) -> tuple[Tensor, dict[str, Tensor]]:
         """A zero that keeps the loss dict's keys (and the graph's dtype) as the other objectives do."""
         self._check(obs, embed, post, prior)
         return embed.new_zeros(()), {}

@@ -11,7 +11,7 @@ from btrl.networks import MLP
 from btrl.objectives.base import Objective, check_target
 
 if TYPE_CHECKING:
-    from btrl.world_model.rssm import RSSMState
+    from btrl.world_model.rssm import LatentState
 
 
 def info_nce_loss(scores: Tensor) -> Tensor:
@@ -34,8 +34,8 @@ class InfoNCEObjective(Objective):
         self.embed_net = MLP(embed_dim, dim, embed_units, 1, out_act=head_activation)
         self.target = check_target(target)
 
-    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
-             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, obs: Tensor, embed: Tensor, post: LatentState,
+             prior: LatentState) -> tuple[Tensor, dict[str, Tensor]]:
         """InfoNCE over all B·T pairs; metrics: objective/accuracy (positive scored highest in its row)."""
         self._check(obs, embed, post, prior)
         feat = (post if self.target == "posterior" else prior).feat  # (B, T, F)

@@ -12,7 +12,7 @@ from btrl.networks import ConvDecoder, NormConvDecoder
 from btrl.objectives.base import Objective
 
 if TYPE_CHECKING:
-    from btrl.world_model.rssm import RSSMState
+    from btrl.world_model.rssm import LatentState
 
 
 class ReconstructionObjective(Objective):
@@ -34,8 +34,8 @@ class ReconstructionObjective(Objective):
         """Mean image (..., C, H, W) in about [-0.5, 0.5]."""
         return self.decoder(feat)
 
-    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
-             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, obs: Tensor, embed: Tensor, post: LatentState,
+             prior: LatentState) -> tuple[Tensor, dict[str, Tensor]]:
         """Pixel negative log-likelihood of the posterior feature's image; metrics: objective/mse (per pixel)."""
         self._check(obs, embed, post, prior)
         mean = self.decoder(post.feat)  # (B, T, C, H, W)

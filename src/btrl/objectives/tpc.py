@@ -74,8 +74,8 @@ class TPCObjective(Objective):
                               "(model=dreamer_v3) use code=posterior")
         self.code_head: nn.Module | None = MLP(embed_dim, stoch, code_units, 1) if code == "embed" else None
 
-    def loss(self, obs: Tensor, embed: Tensor, post: RSSMState,
-             prior: RSSMState) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, obs: Tensor, embed: Tensor, post: LatentState,
+             prior: LatentState) -> tuple[Tensor, dict[str, Tensor]]:
         """-(nce + consistency·cons + iid_weight·iid_nce + center_weight·center); metrics per term."""
         B, T = self._check(obs, embed, post, prior)
         if T <= self.warm_up:

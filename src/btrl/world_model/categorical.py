@@ -48,8 +48,8 @@ class CategoricalState(LatentState):
 
 
 def _one_hot(index: Tensor, like: Tensor) -> Tensor:
-    """One-hot (..., C) of index (...) in like's dtype: a scatter, because F.one_hot checks the index range on
-    the host (a device sync per call on a GPU)."""
+    """One-hot (..., C), float32, of index (...) with like's class count: a scatter, which never reads the index
+    on the host (F.one_hot checks its range there, a host sync per call that `make gpu-check` counts)."""
     return torch.zeros_like(like, dtype=torch.float32).scatter_(-1, index.unsqueeze(-1), 1.0)
 
 
@@ -65,9 +65,9 @@ def straight_through_sample(logits: Tensor, gumbel: Tensor) -> Tensor:
 
 def unimix_logits(raw: Tensor, unimix: float) -> Tensor:
     """log((1 - unimix) softmax(raw) + unimix / classes), float32: every class keeps at least unimix / classes."""
-    probs = raw.float().softmax(-1)
-    if unimix > 0:
-        probs = (1 - unimix) * probs + unimix / raw.shape[-1]
+    if unimix == 0:  # the raw log-probabilities: log(softmax) would underflow to -inf, and 0 · -inf is nan
+        return raw.float().log_softmax(-1)
+    probs = (1 - unimix) * raw.float().softmax(-1) + unimix / raw.shape[-1]
     return probs.log()
 
 
@@ -92,7 +92,7 @@ class CategoricalRSSM(RSSMBase):
         self.latents, self.classes, self.unimix = stoch, classes, float(unimix)
         self.stoch_dim = stoch * classes
         self.feat_dim = deter + self.stoch_dim
-        # Bias-free linear layers before a LayerNorm (its shift is the bias), as DreamerV3's.
+        # Bias-free linear layers before a LayerNorm, as DreamerV3's (the norm's own shift stands in for it).
         self.img_in = nn.Linear(self.stoch_dim + action_dim, hidden, bias=False)
         self.img_in_norm = nn.LayerNorm(hidden)
         self.cell = LayerNormGRUCell(hidden, deter)
@@ -101,7 +101,8 @@ class CategoricalRSSM(RSSMBase):
         self.obs_in = nn.Linear(deter + embed_dim, hidden, bias=False)
         self.obs_in_norm = nn.LayerNorm(hidden)
         self.post_head = nn.Linear(hidden, self.stoch_dim)
-        # deter_0 = tanh(W) (2023 `initial: learned`); zeros (learned_init=False) is Dreamer v1's start.
+        # deter_0 = tanh(W) (2023 `initial: learned`); learned_init=False keeps W = 0: deter_0 = 0, and stoch_0 is
+        # still the prior's mode there.
         self.init_deter = nn.Parameter(torch.zeros(deter), requires_grad=learned_init)
         self._filter = MaybeCompiled(self._filter_step, name="RSSM filter step")
 
@@ -118,7 +119,8 @@ class CategoricalRSSM(RSSMBase):
                 dtype: torch.dtype | None = None) -> CategoricalState:
         """The learned start: deter = tanh(init_deter), stoch = the mode of the prior there; (batch_size, ...)."""
         device = device if device is not None else self.init_deter.device
-        deter = torch.tanh(self.init_deter).to(device).expand(batch_size, self.deter_dim)
+        # contiguous: a stride-0 view would make a compiled filter step compile a second graph for it.
+        deter = torch.tanh(self.init_deter).to(device).expand(batch_size, self.deter_dim).contiguous()
         if dtype is not None:
             deter = deter.to(dtype)
         logits = self._logits(self.prior_head(self.img_out(deter)))  # (N, L, C)
@@ -141,12 +143,13 @@ class CategoricalRSSM(RSSMBase):
         return self._state(self.prior_head(self.img_out(deter)), deter, noise)
 
     def _obs_step(self, prev: CategoricalState, action_proj: Tensor, embed_proj: Tensor, keep: Tensor | None,
-                  noise: tuple[Tensor, Tensor] | tuple[None, None] = (None, None)
-                  ) -> tuple[CategoricalState, CategoricalState]:
-        """(post, prior); where keep (N, 1) is 0 an episode starts again from the learned initial state."""
+                  noise: tuple[Tensor, Tensor] | tuple[None, None] = (None, None),
+                  start: LatentState | None = None) -> tuple[CategoricalState, CategoricalState]:
+        """(post, prior); where keep (N, 1) is 0 an episode starts again from the learned initial state `start`
+        (leading dim 1 or N; computed here when None)."""
         stoch, deter = prev.stoch, prev.deter
         if keep is not None:
-            start = self.initial(deter.shape[0], deter.device, deter.dtype)
+            start = start if start is not None else self.initial(deter.shape[0], deter.device, deter.dtype)
             stoch = keep * stoch + (1 - keep) * start.stoch
             deter = keep * deter + (1 - keep) * start.deter
         prior = self._prior(stoch, deter, action_proj, noise[0])

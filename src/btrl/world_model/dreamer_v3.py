@@ -61,6 +61,4 @@ class DreamerV3WorldModel(WorldModel):
     def reward_loss(self, feat: Tensor, reward: Tensor) -> tuple[Tensor, Tensor]:
         """(Cross-entropy of the two-hot symlog(reward) averaged over (B, T), the prediction (B, T))."""
         logits = self.reward_head.logits(feat)  # (B, T, K)
-        with torch.no_grad():
-            pred = self.reward_head(feat)
-        return self.reward_head.cross_entropy(logits, reward).mean(), pred
+        return self.reward_head.cross_entropy(logits, reward).mean(), self.reward_head.predict(logits.detach())

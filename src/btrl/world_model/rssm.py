@@ -205,9 +205,10 @@ class RSSMBase(nn.Module):
         raise NotImplementedError
 
     def _obs_step(self, prev: LatentState, action_proj: Tensor, embed_proj: Tensor, keep: Tensor | None,
-                  noise: tuple[Tensor, Tensor] | tuple[None, None] = (None, None)
+                  noise: tuple[Tensor, Tensor] | tuple[None, None] = (None, None), start: LatentState | None = None
                   ) -> tuple[LatentState, LatentState]:
-        """(post, prior) from projected action and embed; keep (N, 1) is 0 where an episode starts."""
+        """(post, prior) from projected action and embed; keep (N, 1) is 0 where an episode starts, which then
+        starts from `start` (leading dim 1 or N; `initial`'s when None)."""
         raise NotImplementedError
 
     def _project_action(self, action: Tensor) -> Tensor:
@@ -223,10 +224,14 @@ class RSSMBase(nn.Module):
         return self._prior(stoch, deter, self._project_action(action), noise)
 
     def _filter_step(self, stoch: Tensor, deter: Tensor, action_proj: Tensor, embed_proj: Tensor, keep: Tensor,
-                     prior_noise: Tensor, post_noise: Tensor) -> tuple[Tensor, ...]:
-        """_obs_step on tensors (what torch.compile sees) -> the posterior's fields, then the prior's but deter."""
-        prev = self._state_from(stoch, deter)
-        post, prior = self._obs_step(prev, action_proj, embed_proj, keep, (prior_noise, post_noise))
+                     prior_noise: Tensor, post_noise: Tensor, start_stoch: Tensor, start_deter: Tensor
+                     ) -> tuple[Tensor, ...]:
+        """_obs_step on tensors (what torch.compile sees) -> the posterior's fields, then the prior's but deter.
+
+        start_stoch (1, S), start_deter (1, D): the initial state, computed once per sequence by observe().
+        """
+        prev, start = self._state_from(stoch, deter), self._state_from(start_stoch, start_deter)
+        post, prior = self._obs_step(prev, action_proj, embed_proj, keep, (prior_noise, post_noise), start)
         return (*(getattr(post, f.name) for f in fields(post)),
                 *(getattr(prior, f.name) for f in fields(prior) if f.name != "deter"))
 
@@ -269,6 +274,7 @@ class RSSMBase(nn.Module):
         embed_proj = self._project_embed(embed)  # (B, T, hidden)
         state = state if state is not None else self.initial(B, embed.device, embed.dtype)
         stoch, deter = state.stoch, state.deter
+        start = self.initial(1, embed.device, embed.dtype)  # what is_first resets to: once, not every step
         names = [f.name for f in fields(self.state_cls)]
         n, i_stoch, i_deter = len(names), names.index("stoch"), names.index("deter")
         steps = []
@@ -279,7 +285,7 @@ class RSSMBase(nn.Module):
             prior_noise = self.noise_like(stoch, sample)
             post_noise = self.noise_like(stoch, sample)
             out = self._filter(stoch, deter, action_proj[:, t], embed_proj[:, t], keep[:, t], prior_noise,
-                               post_noise)
+                               post_noise, start.stoch, start.deter)
             steps.append(out)
             stoch, deter = out[i_stoch], out[i_deter]
         # One stack per field at the end: cheaper under autograd than writing into a preallocated buffer,
@@ -321,13 +327,14 @@ class RSSMBase(nn.Module):
         balance (see `kl_weights`): the term is dyn·free(KL(sg(post) || prior)) + rep·free(KL(post || sg(prior))),
         with the free nats of `mode` (see `free_nats_kl`) applied to each part.
         """
-        kl_dims = post.kl_dims(prior)  # (B, T, S')
-        kl = kl_dims.sum(-1).mean()
         weights = kl_weights(balance)
         if weights is None:
-            return free_nats_kl(kl_dims, free_nats, mode), kl
+            kl_dims = post.kl_dims(prior)  # (B, T, S')
+            return free_nats_kl(kl_dims, free_nats, mode), kl_dims.sum(-1).mean()
         dyn_w, rep_w = weights
-        dyn = free_nats_kl(post.detach().kl_dims(prior), free_nats, mode)
+        dyn_dims = post.detach().kl_dims(prior)  # (B, T, S'): the same values as KL(post || prior)
+        kl = dyn_dims.detach().sum(-1).mean()
+        dyn = free_nats_kl(dyn_dims, free_nats, mode)
         rep = free_nats_kl(post.kl_dims(prior.detach()), free_nats, mode)
         return dyn_w * dyn + rep_w * rep, kl
 
@@ -392,10 +399,10 @@ class RSSM(RSSMBase):
         return self._gaussian(self.prior_head(F.elu(self.img_out(deter))), deter, noise)
 
     def _obs_step(self, prev: GaussianState, action_proj: Tensor, embed_proj: Tensor, keep: Tensor | None,
-                  noise: tuple[Tensor, Tensor] | tuple[None, None] = (None, None)
+                  noise: tuple[Tensor, Tensor] | tuple[None, None] = (None, None), start: LatentState | None = None
                   ) -> tuple[GaussianState, GaussianState]:
         """(post, prior) from projected action and embed; keep (N, 1) is 0 where an episode starts (the state
-        starts again from zeros).
+        starts again from zeros, `initial`'s, so `start` is not read).
 
         noise: the (prior, posterior) standard-normal draws, drawn here (in that order) when None.
         """
