@@ -107,6 +107,8 @@ def table_headline(res) -> str:
     rows = [
         ("Does it learn clean cartpole on a CPU (≥ " + f"{goal:.1f}, 3× random)?",
          f"`cpu_best`: {lc('v3_best_clean', 'dreamer', 'dreamer_v3', 'sample')}", "learning_dreamer_v3.md"),
+        ("… with DreamerV3's world model (`cpu_dreamer_v3`)?",
+         f"{lc('v3_model_clean', 'dreamer', 'dreamer_v3', 'sample')}", "world_model_v3.md"),
         ("… with the report's Dreamer v1 behaviour?",
          f"Dreamer {lc('v3_clean', 'dreamer', 'dreamer_v1', 'mean')}; `btrl_r2` "
          f"{lc('btrl_r2_v1_clean', 'btrl_r2', 'dreamer_v1', 'mean')}", "learning.md"),
