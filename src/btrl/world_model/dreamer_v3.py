@@ -21,18 +21,10 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-from btrl.networks import NormConvEncoder, TwoHotHead
+from btrl.networks import NormConvEncoder, TwoHotHead, keras_init_
 from btrl.objectives.base import Objective
 from btrl.world_model.categorical import CategoricalRSSM
 from btrl.world_model.world_model import WorldModel
-
-
-def fan_avg_init_(module: nn.Module) -> None:
-    """DreamerV3's fan-average initialisation (Glorot-uniform here), zero biases; LayerNorms keep theirs."""
-    if isinstance(module, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
-        nn.init.xavier_uniform_(module.weight)
-        if module.bias is not None:
-            nn.init.zeros_(module.bias)
 
 
 class DreamerV3WorldModel(WorldModel):
@@ -50,7 +42,8 @@ class DreamerV3WorldModel(WorldModel):
                                     hidden=hidden, unimix=unimix, learned_init=learned_init)
         self.reward_head = TwoHotHead(self.rssm.feat_dim, reward_units, reward_layers, reward_bins, "symlog")
         self._attach_objective(objective, action_dim, "v3")
-        self.apply(fan_avg_init_)
+        # Glorot-uniform kernels, zero biases: the variance of DreamerV3's fan-average init (no GRUCell here).
+        self.apply(keras_init_)
         with torch.no_grad():  # the reward head's zero output layer, after the init above
             self.reward_head.net[-1].weight.zero_()
 
