@@ -107,3 +107,25 @@ def test_results_files_keep_one_layout_and_merge_by_key(tmp_path):
     data = results.load("s", tmp_path)
     assert data["schema"] == "x" and data["rows"] == [{"k": 1, "v": 1}, {"k": 2, "v": 20}, {"k": 3, "v": 3}]
     assert (tmp_path / "s.json").read_text().count("\n") == 1 + 1 + 1 + 3 + 1 + 1  # {, schema, rows:, 3, ], }
+
+
+def _probe_row(variant: str, updates: int, seed: int, r2: float, task: str = "cartpole_swingup",
+               background: str = "builtin") -> dict:
+    return {"variant": variant, "task": task, "background": background, "seed": seed, "target": "state",
+            "updates": updates, "r2_mean": r2}
+
+
+def test_the_curve_figure_draws_variants_probed_past_500_updates_with_none_and_the_controls(tmp_path):
+    rows = [_probe_row("none", 500, 0, 0.0), _probe_row("dreamer", 500, 0, 0.3),  # one count: not a curve
+            _probe_row("oracle_w10", 500, 0, 0.15), _probe_row("oracle_w10", 2000, 0, 0.6),
+            _probe_row("oracle_w10", 2000, 1, 0.62), _probe_row("none_r100", 2000, 0, 0.13),
+            _probe_row("actions@50", 0, 0, 0.10), _probe_row("oracle_w10", 2000, 0, 0.9, background="none")]
+    res = {"representation": {"rows": rows}, "learn_check": {"rows": {}, "runs": []}}
+    kept = report._curve_rows(res, "cartpole_swingup", "builtin")
+    assert sorted({r["variant"] for r in kept}) == ["actions@50", "none", "none_r100", "oracle_w10"]
+    assert all(r["background"] == "builtin" for r in kept)
+    path = tmp_path / "representation_curves_cartpole_swingup_builtin.png"
+    report.figure_maker(path.name, res)(path)
+    assert path.stat().st_size > 10_000
+    with pytest.raises(ValueError, match="no probe rows"):
+        report.figure_maker("representation_curves_walker_walk_builtin.png", res)(tmp_path / "w.png")

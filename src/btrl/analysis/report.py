@@ -237,6 +237,17 @@ def _repr_rows(res: Results, updates: str) -> list[dict]:
     return rows + [r for r in res["representation"]["rows"] if r.get("updates") == 0 and r["task"] in tasks]
 
 
+def _curve_rows(res: Results, task: str, background: str) -> list[dict]:
+    """One task x background's rows for its R²-against-updates figure: every variant probed at more than one update
+    count (or only past 500), `none` as the floor, and the action controls."""
+    rows = [r for r in res["representation"]["rows"] if (r["task"], r["background"]) == (task, background)]
+    counts: dict[str, set[int]] = {}
+    for r in rows:
+        counts.setdefault(r["variant"], set()).add(int(r.get("updates") or 0))
+    keep = {v for v, n in counts.items() if len(n) > 1 or max(n) > 500} | {"none"}
+    return [r for r in rows if r["variant"] in keep or representation.is_control(r["variant"])]
+
+
 def table_representation(res: Results, updates: str = "500", variants: str = "") -> str:
     """The benchmark's main table (state, state@15, reward, leakage R², clean and natural) at an update count."""
     rows = _repr_rows(res, updates)
@@ -563,7 +574,8 @@ def render_page(text: str, res: Results) -> str:
 # ------------------------------------------------------------------------------------------ figures
 def figure_maker(name: str, res: Results) -> Callable[[Path], None]:
     """What draws `figures/<name>`: learn_check_<row>.png (curves), learn_check_<row>_finals.png,
-    representation_<updates>.png, observations.png."""
+    representation_<updates>.png, representation_curves_<task>_<background>.png (R² against updates),
+    observations.png."""
     stem = name.removesuffix(".png")
     rows = res["learn_check"]["rows"]
     if stem.startswith("learn_check_"):
@@ -576,6 +588,9 @@ def figure_maker(name: str, res: Results) -> Callable[[Path], None]:
         random_mean = res.random_mean(runs[0]["background"])
         draw = learncheck.plot_finals if finals else learncheck.plot_curves
         return lambda path: draw(runs, random_mean, path, title=f"{rows[row]['label']} ({row})")
+    if stem.startswith("representation_curves_"):
+        task, _, background = stem.removeprefix("representation_curves_").rpartition("_")
+        return lambda path: representation.plot_curves(_curve_rows(res, task, background), path, task, background)
     if stem.startswith("representation_") and stem.removeprefix("representation_").isdigit():
         updates = stem.removeprefix("representation_")
         return lambda path: representation.plot(_repr_rows(res, updates), path)
@@ -585,7 +600,7 @@ def figure_maker(name: str, res: Results) -> Callable[[Path], None]:
             preview(["--out", str(path)])
         return observations
     raise ValueError(f"no generator for figure {name} (learn_check_<row>[_finals].png, representation_<updates>.png, "
-                     "observations.png)")
+                     "representation_curves_<task>_<background>.png, observations.png)")
 
 
 def pages(root: Path) -> list[Path]:
