@@ -25,6 +25,7 @@ draws the docs' figure from every row.
   python benchmarks/bench_repr.py --report-only         # the report from the runs already done
   python benchmarks/bench_repr.py --probe-at 500 1000 2000 5000   # curves: one run to 5000, probed at each
   python benchmarks/bench_repr.py --policy-run runs/cpu_best_s0   # + probe sets that run's actor plays
+  python benchmarks/bench_repr.py --ablations --tasks cheetah_run --backgrounds builtin --updates 2000
 
 Curves (`--probe-at N ...`): each variant x seed is trained once, to the largest N, and the same world model is
 probed after each listed update count (rows carry `updates`; `run_updates` is the run's length). Its first N
@@ -42,6 +43,8 @@ run is probed on every dataset. A policy dataset's cache folder names the run an
 `actions@W`: a ridge probe from the last W actions alone (btrl.analysis.probes.action_control), seconds on the
 cached datasets; the printed table reads every state R² against the best of them (`--controls` alone: none).
 `--reward-scales 1 100` runs every variant at each reward-loss scale (`<label>_r100`: model.reward_scale=100).
+`--ablations` adds the report's three BTRL ablations (ABLATIONS: BT weight, λ, projection size, one key changed at a
+time) and, after the run, their figure <figure>_ablation_<updates>.png with the report's findings marked.
 """
 
 from __future__ import annotations
@@ -62,13 +65,19 @@ import _common  # noqa: E402,F401  (this checkout's src first on sys.path, also 
 import numpy as np  # noqa: E402
 
 from btrl.analysis import results  # noqa: E402
-from btrl.analysis.representation import coverage, curves, plot, plot_curves, table  # noqa: E402
+from btrl.analysis.representation import (REPORT_ABLATIONS, ablation_points, ablation_table, coverage,  # noqa: E402
+                                          curves, plot, plot_ablations, plot_curves, table)
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURE = ROOT / "runs" / "bench_repr" / "representation.png"  # this call's rows; the docs' figure: btrl-report
 CONF = ROOT / "conf"
 DEFAULT_VARIANTS = ("dreamer", "cvrl", "btrl")
 DEFAULT_CONTROLS = (15, 50)
+# `--ablations`: the report's three BTRL ablations (ch. 5.3) asked of the latent. Each value of one key with the
+# others at the report's optima (REPORT_ABLATIONS, conf/objective/btrl.yaml's defaults), so the optimum is the
+# plain `btrl` run and shared by the three axes.
+ABLATIONS = {"weight": (0.001, 0.01, 0.1, 1.0), "lambd": (0.001, 0.01, 0.1), "proj_dim": (200, 1000)}
+ABLATION_LABELS = {"weight": "w", "lambd": "lambda", "proj_dim": "proj"}
 
 
 def REPR_KEY(row: dict) -> tuple:
@@ -99,6 +108,15 @@ def with_reward_scales(variants: list[tuple[str, list[str]]], scales: list[float
                 out.append((label, overrides))
             else:
                 out.append((f"{label}_r{scale:g}", [*overrides, f"model.reward_scale={scale:g}"]))
+    return out
+
+
+def ablation_variants() -> list[str]:
+    """`--ablations`' variants: `btrl` (every key at the report's optimum) and `btrl_<key><value>` per other value."""
+    out = ["btrl"]
+    for key, values in ABLATIONS.items():
+        best = REPORT_ABLATIONS[key][0]
+        out += [f"btrl_{ABLATION_LABELS[key]}{v:g}:objective=btrl,objective.{key}={v:g}" for v in values if v != best]
     return out
 
 
@@ -386,8 +404,13 @@ def control_rows(task: str, background: str, directory: Path, windows: list[int]
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS),
-                        help="objective names or 'label:override,...' (Hydra overrides on experiment=cpu)")
+    parser.add_argument("--variants", nargs="+", default=None,
+                        help="objective names or 'label:override,...' (Hydra overrides on experiment=cpu; default "
+                             f"{' '.join(DEFAULT_VARIANTS)}, or none with --ablations)")
+    parser.add_argument("--ablations", action="store_true",
+                        help="add the report's BTRL ablations: " + "; ".join(
+                            f"{k} {', '.join(f'{v:g}' for v in vs)}" for k, vs in ABLATIONS.items())
+                        + " (the others at the report's optima)")
     parser.add_argument("--reward-scales", nargs="+", type=float, default=[1.0],
                         help="every variant at each model.reward_scale; scale S labels it <label>_r<S> (default 1)")
     parser.add_argument("--tasks", nargs="+", default=["cartpole_swingup", "cheetah_run"])
@@ -417,6 +440,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "--controls alone: none)")
     parser.add_argument("--quick", action="store_true", help="tiny model and dataset, a few updates (tests)")
     args = parser.parse_args(argv)
+    if args.variants is None:
+        args.variants = ["none"] if args.ablations else list(DEFAULT_VARIANTS)
+    if args.ablations:
+        args.variants = list(dict.fromkeys([*args.variants, *ablation_variants()]))
     if args.quick:
         args.wm_episodes, args.probe_episodes, args.episode_length = 2, 4, 60
         args.seeds = args.seeds[:1]
@@ -533,6 +560,11 @@ def report(rows: list[dict], args: argparse.Namespace) -> None:
                 curve = args.figure.with_name(f"{args.figure.stem}_curves_{task}_{background}.png")
                 plot_curves(rows, curve, task, background)
                 print(f"curves: {curve}")
+    if ablation_points(rows, args.updates):
+        ablation = args.figure.with_name(f"{args.figure.stem}_ablation_{args.updates}.png")
+        plot_ablations(rows, ablation, args.updates)
+        print(f"ablations: {ablation}")
+        print(ablation_table(rows, args.updates))
     print(f"at {args.updates} updates:")
     print(table(last, against_controls=bool(args.controls)))
     print()

@@ -257,6 +257,12 @@ def table_representation(res: Results, updates: str = "500", variants: str = "")
     return representation.table(rows)
 
 
+def table_representation_ablation(res: Results, updates: str = "2000") -> str:
+    """The report's BTRL ablations read on the latent: state R² per key x value x task x background at an update
+    count, `none` beside it, the report's finding on its best value."""
+    return representation.ablation_table(res["representation"]["rows"], int(updates))
+
+
 def table_representation_coverage(res: Results, updates: str = "500") -> str:
     """The probe data's spread: the test targets' per-dimension std per task and background."""
     return representation.coverage([r for r in _repr_rows(res, updates) if r.get("updates")])
@@ -536,6 +542,7 @@ TABLES: dict[str, Callable[..., str]] = {
     "checkpoint_evals": table_checkpoint_evals,
     "random_baseline": table_random_baseline,
     "representation": table_representation,
+    "representation_ablation": table_representation_ablation,
     "representation_coverage": table_representation_coverage,
     "representation_natural": table_representation_natural,
     "background_contrast": table_background_contrast,
@@ -575,7 +582,7 @@ def render_page(text: str, res: Results) -> str:
 def figure_maker(name: str, res: Results) -> Callable[[Path], None]:
     """What draws `figures/<name>`: learn_check_<row>.png (curves), learn_check_<row>_finals.png,
     representation_<updates>.png, representation_curves_<task>_<background>.png (R² against updates),
-    observations.png."""
+    representation_ablation_<updates>.png (the report's BTRL ablations on the latent), observations.png."""
     stem = name.removesuffix(".png")
     rows = res["learn_check"]["rows"]
     if stem.startswith("learn_check_"):
@@ -591,6 +598,9 @@ def figure_maker(name: str, res: Results) -> Callable[[Path], None]:
     if stem.startswith("representation_curves_"):
         task, _, background = stem.removeprefix("representation_curves_").rpartition("_")
         return lambda path: representation.plot_curves(_curve_rows(res, task, background), path, task, background)
+    if stem.startswith("representation_ablation_") and stem.removeprefix("representation_ablation_").isdigit():
+        n = int(stem.removeprefix("representation_ablation_"))
+        return lambda path: representation.plot_ablations(res["representation"]["rows"], path, n)
     if stem.startswith("representation_") and stem.removeprefix("representation_").isdigit():
         updates = stem.removeprefix("representation_")
         return lambda path: representation.plot(_repr_rows(res, updates), path)
@@ -600,7 +610,8 @@ def figure_maker(name: str, res: Results) -> Callable[[Path], None]:
             preview(["--out", str(path)])
         return observations
     raise ValueError(f"no generator for figure {name} (learn_check_<row>[_finals].png, representation_<updates>.png, "
-                     "representation_curves_<task>_<background>.png, observations.png)")
+                     "representation_curves_<task>_<background>.png, representation_ablation_<updates>.png, "
+                     "observations.png)")
 
 
 def pages(root: Path) -> list[Path]:

@@ -247,3 +247,124 @@ def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dic
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return drawn
+
+
+# ------------------------------------------------------------------------------- the report's ablations
+# The report's ch. 5.3 ablations of BTRL on natural cheetah, measured by returns: per key, the value it found
+# best (conf/objective/btrl.yaml's default) and what it says. The benchmark's `--ablations` asks the same of
+# the latent (the values in benchmarks/bench_repr.py's ABLATIONS).
+REPORT_ABLATIONS: dict[str, tuple[float, str]] = {
+    "weight": (0.001, "report: best 0.001, collapse above 1"),
+    "lambd": (0.01, "report: best 0.01"),
+    "proj_dim": (1000, "report: 200 and 1000 differ little"),
+}
+ABLATION_TITLES = {"weight": "BT loss weight", "lambd": "BT λ (off-diagonal weight)", "proj_dim": "projection size"}
+
+
+def ablation_value(row: dict, key: str) -> float | None:
+    """Where a row sits on ablation `key`'s axis: the value of `objective.<key>` of its `objective=btrl` run (the
+    report's optimum when not overridden); None for a row that is not plain BTRL with at most that key changed
+    (another objective, another key, or any other override such as a reward scale or a prior target)."""
+    overrides = dict(o.split("=", 1) for o in row.get("overrides", []) if "=" in o)
+    if overrides.pop("objective", None) != "btrl":
+        return None
+    value = overrides.pop(f"objective.{key}", None)
+    if overrides:
+        return None
+    return REPORT_ABLATIONS[key][0] if value is None else float(value)
+
+
+def ablation_points(rows: list[dict], updates: int, target: str = "state", data: str = "random"
+                    ) -> dict[tuple[str, str], dict[str, list[tuple[float, float, float, float, int]]]]:
+    """Per task x background with a non-default point, per ablation key: [(value, mean, min, max, seeds)] of
+    `target` R² at `updates`, values ascending. A key with only the default row is left out."""
+    groups: dict[tuple[str, str, str, float], list[float]] = {}
+    for r in rows:
+        if (r.get("updates") != updates or r["target"] != target or data_of(r) != data
+                or r.get("r2_mean") is None):
+            continue
+        for key in REPORT_ABLATIONS:
+            value = ablation_value(r, key)
+            if value is not None:
+                groups.setdefault((r["task"], r["background"], key, value), []).append(r["r2_mean"])
+    out: dict[tuple[str, str], dict[str, list]] = {}
+    for (task, background, key, value), x in sorted(groups.items()):
+        out.setdefault((task, background), {}).setdefault(key, []).append(
+            (value, float(np.mean(x)), float(np.min(x)), float(np.max(x)), len(x)))
+    return {tb: {k: p for k, p in keys.items() if len(p) > 1} for tb, keys in out.items()
+            if any(len(p) > 1 for p in keys.values())}
+
+
+def _reference_level(rows: list[dict], variant: str, task: str, background: str, updates: int,
+                     target: str = "state") -> float | None:
+    """Mean R² over seeds of one variant (e.g. `none`) at an update count (controls: at 0), or None."""
+    x = [r["r2_mean"] for r in rows if (r["variant"], r["task"], r["background"], r["target"]) ==
+         (variant, task, background, target) and r.get("updates") in (updates, 0) and data_of(r) == "random"
+         and r.get("r2_mean") is not None]
+    return float(np.mean(x)) if x else None
+
+
+def ablation_table(rows: list[dict], updates: int) -> str:
+    """The ablations' state R² per key x value x task x background, with `none`'s at the same count beside it."""
+    points = ablation_points(rows, updates)
+    lines = ["| ablation | value | task | background | state R² | seeds | `none` | report |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (task, background), keys in points.items():
+        floor = _reference_level(rows, "none", task, background, updates)
+        for key, values in keys.items():
+            best, claim = REPORT_ABLATIONS[key]
+            for value, mean, low, high, n in values:
+                mark = claim.removeprefix("report: ") if value == best else ""
+                lines.append(f"| {key} | {value:g} | {task} | {background} | {mean:.2f} ({low:.2f}–{high:.2f}) | {n} "
+                             f"| {'–' if floor is None else f'{floor:.2f}'} | {mark} |")
+    return "\n".join(lines)
+
+
+def plot_ablations(rows: list[dict], path: Path, updates: int) -> None:
+    """State R² at `updates` against each ablation key's value (a row of panels per task x background): mean over
+    seeds with min–max whiskers, `none` at the same count as the floor, the best action control as a grey line,
+    the report's best value as a vertical line labelled with what the report found by returns."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = ablation_points(rows, updates)
+    if not points:
+        raise ValueError(f"no ablation rows (objective=btrl with one of {', '.join(REPORT_ABLATIONS)} changed) at "
+                         f"{updates} updates")
+    keys = list(REPORT_ABLATIONS)
+    fig, axes = plt.subplots(len(points), len(keys), figsize=(4.3 * len(keys), 3.4 * len(points)), squeeze=False)
+    controls = best_controls(rows)
+    for i, ((task, background), by_key) in enumerate(points.items()):
+        floor = _reference_level(rows, "none", task, background, updates)
+        for j, key in enumerate(keys):
+            ax = axes[i, j]
+            best, claim = REPORT_ABLATIONS[key]
+            if key in by_key:
+                value, mean, low, high, _ = (np.array(c) for c in zip(*by_key[key]))
+                ax.errorbar(value, mean, yerr=[mean - low, high - mean], marker="o", capsize=3, color="tab:blue",
+                            label="btrl")
+                ax.set_xscale("log")
+                ax.set_xticks(value, [f"{v:g}" for v in value])
+                ax.minorticks_off()
+            else:
+                ax.text(0.5, 0.5, "not measured", ha="center", va="center", transform=ax.transAxes, color="gray")
+            if floor is not None:
+                ax.axhline(floor, color="black", ls="--", lw=1.2, label="none (floor)")
+            control = controls.get((task, background, "random"))
+            if control:
+                ax.axhline(control[1], color="tab:gray", ls=":", lw=1.2, label=f"{control[0]} (no model)")
+            ax.axvline(best, color="tab:red", lw=1, alpha=0.6, label=claim)
+            ax.axhline(0, color="k", lw=0.5)
+            ax.set_ylim(-0.2, 1.0)
+            ax.set_xlabel(ABLATION_TITLES[key])
+            ax.set_ylabel("state R² (posterior)")
+            ax.set_title(f"{task}, {'clean' if background == 'none' else f'natural ({background})'}", fontsize=9)
+            ax.legend(fontsize=7, loc="upper right")
+    fig.suptitle(f"The report's BTRL ablations read on the latent at {updates} updates "
+                 "(mean over seeds, whiskers: min–max)", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

@@ -1,0 +1,93 @@
+"""The report's BTRL ablations asked of the latent: bench_repr's `--ablations` grid composes with the values it
+names, the rows find their place on each axis, and the table and figure come out of results rows."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from btrl.analysis import report
+from btrl.analysis.representation import (REPORT_ABLATIONS, ablation_points, ablation_table, ablation_value,
+                                          plot_ablations)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_repr  # noqa: E402
+
+
+def test_the_report_optima_are_btrl_defaults_and_every_ablation_variant_composes_with_its_value():
+    defaults = bench_repr.compose(["objective=btrl"]).objective
+    assert {k: defaults[k] for k in REPORT_ABLATIONS} == {k: best for k, (best, _) in REPORT_ABLATIONS.items()}
+    args = bench_repr.parse_args(["--ablations"])
+    # none (the floor), plain btrl (the optimum of all three axes), then one changed key per variant
+    assert args.variants[:2] == ["none", "btrl"]
+    labels = [bench_repr.parse_variant(v)[0] for v in args.variants]
+    assert labels == ["none", "btrl", "btrl_w0.01", "btrl_w0.1", "btrl_w1", "btrl_lambda0.001", "btrl_lambda0.1",
+                      "btrl_proj200"]
+    for spec in args.variants[2:]:
+        _, overrides = bench_repr.parse_variant(spec)
+        key, value = overrides[1].removeprefix("objective.").split("=")
+        cfg = bench_repr.compose(overrides).objective
+        assert cfg[key] == pytest.approx(float(value))
+        assert all(cfg[k] == best for k, (best, _) in REPORT_ABLATIONS.items() if k != key)
+    # given variants stay and come first; the ablation's are not repeated
+    assert bench_repr.parse_args(["--ablations", "--variants", "btrl", "tpc"]).variants[:3] == [
+        "btrl", "tpc", "btrl_w0.01:objective=btrl,objective.weight=0.01"]
+    assert bench_repr.parse_args([]).variants == list(bench_repr.DEFAULT_VARIANTS)
+
+
+def _row(variant: str, overrides: list[str], seed: int, r2: float, updates: int = 2000,
+         task: str = "cheetah_run", background: str = "builtin") -> dict:
+    return {"variant": variant, "overrides": overrides, "task": task, "background": background, "seed": seed,
+            "target": "state", "updates": updates, "r2_mean": r2, "data": "random"}
+
+
+def _ablation_rows() -> list[dict]:
+    rows = []
+    for seed, shift in ((0, 0.0), (1, 0.1)):
+        rows += [_row("btrl", ["objective=btrl"], seed, 0.3 + shift),
+                 _row("btrl_w0.1", ["objective=btrl", "objective.weight=0.1"], seed, 0.5 + shift),
+                 _row("btrl_w1", ["objective=btrl", "objective.weight=1"], seed, -0.1 + shift),
+                 _row("btrl_lambda0.1", ["objective=btrl", "objective.lambd=0.1"], seed, 0.2 + shift),
+                 _row("none", ["objective=none"], seed, 0.25),
+                 # not on any axis: another override, another objective, another update count
+                 _row("btrl_prior", ["objective=btrl", "objective.target=prior"], seed, 0.9),
+                 _row("btrl_r100", ["objective=btrl", "model.reward_scale=100"], seed, 0.9),
+                 _row("btrl_r2", ["objective=btrl_r2"], seed, 0.9),
+                 _row("btrl_w0.1", ["objective=btrl", "objective.weight=0.1"], seed, 0.9, updates=500)]
+    return rows + [_row("actions@15", [], 0, 0.69, updates=0)]
+
+
+def test_a_row_sits_on_an_axis_only_when_it_is_plain_btrl_with_at_most_that_key_changed():
+    assert ablation_value(_row("btrl", ["objective=btrl"], 0, 0), "weight") == 0.001
+    assert ablation_value(_row("btrl", ["objective=btrl"], 0, 0), "proj_dim") == 1000
+    weight = _row("w", ["objective=btrl", "objective.weight=0.1"], 0, 0)
+    assert ablation_value(weight, "weight") == 0.1
+    assert ablation_value(weight, "lambd") is None  # a changed weight is not the λ axis' optimum
+    assert ablation_value(_row("p", ["objective=btrl", "objective.target=prior"], 0, 0), "weight") is None
+    assert ablation_value(_row("n", ["objective=none"], 0, 0), "weight") is None
+
+
+def test_ablation_points_table_and_figure_from_rows(tmp_path):
+    rows = _ablation_rows()
+    points = ablation_points(rows, 2000)
+    weight = points["cheetah_run", "builtin"]["weight"]
+    assert [(v, round(m, 3), n) for v, m, _, _, n in weight] == [(0.001, 0.35, 2), (0.1, 0.55, 2), (1.0, -0.05, 2)]
+    assert weight[0][2:4] == pytest.approx((0.3, 0.4))  # min-max over the seeds
+    assert [p[0] for p in points["cheetah_run", "builtin"]["lambd"]] == [0.01, 0.1]
+    assert "proj_dim" not in points["cheetah_run", "builtin"]  # the default row alone is no ablation
+    assert ablation_points(rows, 500) == {}  # one point per axis at 500
+    text = ablation_table(rows, 2000)
+    assert "| weight | 0.001 | cheetah_run | builtin | 0.35 (0.30–0.40) | 2 | 0.25 | best 0.001, collapse above 1 |" in text
+    assert "| lambd | 0.1 | cheetah_run | builtin | 0.25 (0.20–0.30) | 2 | 0.25 |  |" in text
+    path = tmp_path / "ablation.png"
+    plot_ablations(rows, path, 2000)
+    assert path.stat().st_size > 20_000
+    with pytest.raises(ValueError, match="no ablation rows"):
+        plot_ablations(rows, path, 500)
+    # btrl-report: the same table and figure from a results file's rows
+    res = {"representation": {"rows": rows}, "learn_check": {"rows": {}, "runs": []}}
+    assert report.render_table(res, "representation_ablation", " updates=2000").strip() == text
+    report.figure_maker("representation_ablation_2000.png", res)(tmp_path / "from_report.png")
+    assert (tmp_path / "from_report.png").stat().st_size > 20_000
