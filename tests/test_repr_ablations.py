@@ -79,7 +79,8 @@ def test_ablation_points_table_and_figure_from_rows(tmp_path):
     assert "proj_dim" not in points["cheetah_run", "builtin"]  # the default row alone is no ablation
     assert ablation_points(rows, 500) == {}  # one point per axis at 500
     text = ablation_table(rows, 2000)
-    assert "| weight | 0.001 | cheetah_run | builtin | 0.35 (0.30–0.40) | 2 | 0.25 | best 0.001, collapse above 1 |" in text
+    assert ("| weight | 0.001 | cheetah_run | builtin | 0.35 (0.30–0.40) | 2 | 0.25 "
+            "| best 0.001, collapse above 1 |") in text
     assert "| lambd | 0.1 | cheetah_run | builtin | 0.25 (0.20–0.30) | 2 | 0.25 |  |" in text
     path = tmp_path / "ablation.png"
     plot_ablations(rows, path, 2000)
