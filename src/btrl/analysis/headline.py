@@ -118,7 +118,9 @@ def table_headline(res) -> str:
          f"{lc('natural_v1', 'dreamer', 'dreamer_v1', 'mean')}", "learning_natural.md"),
         ("Does a latent read natural cartpole's state (probe R², 2000 updates)?",
          f"best unsupervised `none_r100` {r2('none_r100', 2000)}; state-supervised ceiling "
-         f"{r2('oracle_w10', 2000)}", "representations.md"),
+         f"{r2('oracle_w10', 2000)}; the last 50 actions alone, no pixels, "
+         f"{_state_r2(res, 'actions@50', 0)['mean']:.2f}",
+         "representations.md"),
         ("How fast is an update (Dreamer v1 sizes, 50 × 50, AMX Xeon, bf16)?",
          f"BTRL {speed['update/btrl/bf16']['ratio']:.2f}×, Dreamer {speed['update/dreamer/bf16']['ratio']:.2f}× "
          "the plain PyTorch update", "benchmarks.md"),
