@@ -129,3 +129,22 @@ def test_the_curve_figure_draws_variants_probed_past_500_updates_with_none_and_t
     assert path.stat().st_size > 10_000
     with pytest.raises(ValueError, match="no probe rows"):
         report.figure_maker("representation_curves_walker_walk_builtin.png", res)(tmp_path / "w.png")
+
+
+def test_the_improvement_table_is_rliables_probability_between_the_groups_finals():
+    res = report.Results()
+    text = report.render_table(res, "learn_check_improvement", " rows=none_r100_natural,btrl_r2_r100_natural "
+                               "policy=mean")
+    (line,) = [x for x in text.splitlines() if x.startswith("| `none`")]
+    finals = {}
+    for name in ("none_r100_natural", "btrl_r2_r100_natural"):
+        finals[name] = [report.learncheck.final(r["evals"]) for r in res["learn_check"]["runs"]
+                        if r["row"] == name and r["policy"] == "mean"]
+    x, y = finals["none_r100_natural"], finals["btrl_r2_r100_natural"]
+    by_hand = sum((a > b) + 0.5 * (a == b) for a in x for b in y) / (len(x) * len(y))  # Mann-Whitney U / (n m)
+    point, low, high = (float(v) for v in line.split("|")[5].replace("[", "").replace("]", "").replace(",", "")
+                        .split())
+    assert point == pytest.approx(by_hand, abs=0.005) and low <= point <= high
+    assert 0 <= low and high <= 1
+    with pytest.raises(ValueError, match="needs two groups"):
+        report.render_table(res, "learn_check_improvement", " rows=none_r100_natural policy=mean")

@@ -170,6 +170,32 @@ def table_learn_check_seeds(res: Results, rows: str = "", policy: str = "", seed
     return "\n".join(lines)
 
 
+def table_learn_check_improvement(res: Results, rows: str = "", policy: str = "") -> str:
+    """rliable's probability of improvement between the learn-check groups of `rows` (row × objective × behaviour ×
+    background × policy): P(a seed of X ends above a seed of Y) from their finals, with its 95% stratified-bootstrap
+    interval, one line per pair, X the group listed first."""
+    from btrl.analysis.stats import probability_of_improvement
+
+    data = res["learn_check"]
+    groups = [(name, key, group) for name in _split(rows) or list(data["rows"])
+              for key, group in learncheck.groups_of(_lc_runs(res, name, policy)).items()]
+    if len(groups) < 2:
+        raise ValueError(f"learn_check_improvement needs two groups; rows {rows!r} give {len(groups)}")
+
+    def label(name: str, key: tuple) -> str:
+        objective, behavior, background, pol = key
+        return f"`{objective}`, `{behavior}`, {_bg(background)}, {pol} (`{name}`)"
+
+    lines = ["| X | Y | finals of X | finals of Y | P(X > Y) [95% CI] |", "|---|---|---|---|---|"]
+    for i, (name_x, key_x, x) in enumerate(groups):
+        for name_y, key_y, y in groups[i + 1:]:
+            fx, fy = ([learncheck.final(r["evals"]) for r in g] for g in (x, y))
+            point, low, high = probability_of_improvement({learncheck.TASK: fx}, {learncheck.TASK: fy})
+            lines.append(f"| {label(name_x, key_x)} | {label(name_y, key_y)} | {', '.join(_fmt(f) for f in fx)} "
+                         f"| {', '.join(_fmt(f) for f in fy)} | {point:.2f} [{low:.2f}, {high:.2f}] |")
+    return "\n".join(lines)
+
+
 def table_learn_check_policies(res: Results, rows: str = "", seeds: str = "") -> str:
     """Rows evaluated both ways: finals, mean [95% CI] and goal of the policy sample and of the actor's mean."""
     data = res["learn_check"]
@@ -539,6 +565,7 @@ def table_latent_probes(res: Results, study: str = "probe_50k") -> str:
 TABLES: dict[str, Callable[..., str]] = {
     "learn_check": table_learn_check,
     "learn_check_evals": table_learn_check_evals,
+    "learn_check_improvement": table_learn_check_improvement,
     "checkpoint_evals": table_checkpoint_evals,
     "random_baseline": table_random_baseline,
     "representation": table_representation,
