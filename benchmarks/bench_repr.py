@@ -76,7 +76,7 @@ DEFAULT_CONTROLS = (15, 50)
 # `--ablations`: the report's three BTRL ablations (ch. 5.3) asked of the latent. Each value of one key with the
 # others at the report's optima (REPORT_ABLATIONS, conf/objective/btrl.yaml's defaults), so the optimum is the
 # plain `btrl` run and shared by the three axes.
-ABLATIONS = {"weight": (0.001, 0.01, 0.1, 1.0), "lambd": (0.001, 0.01, 0.1), "proj_dim": (200, 1000)}
+ABLATIONS = {"weight": (0.001, 0.01, 0.1, 1.0, 10.0), "lambd": (0.001, 0.01, 0.1), "proj_dim": (200, 1000)}
 ABLATION_LABELS = {"weight": "w", "lambd": "lambda", "proj_dim": "proj"}
 
 
@@ -443,7 +443,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.variants is None:
         args.variants = ["none"] if args.ablations else list(DEFAULT_VARIANTS)
     if args.ablations:
-        args.variants = list(dict.fromkeys([*args.variants, *ablation_variants()]))
+        args.variants = [*args.variants, *ablation_variants()]
+    # One run per (label, overrides): a variant given twice, or given and generated, trains once.
+    seen: dict[str, list[str]] = {}
+    unique = []
+    for spec in args.variants:
+        label, overrides = parse_variant(spec)
+        if label in seen:
+            if seen[label] != overrides:
+                parser.error(f"variant {label!r} is given twice with different overrides: {seen[label]} and "
+                             f"{overrides}")
+            continue
+        seen[label] = overrides
+        unique.append(spec)
+    args.variants = unique
     if args.quick:
         args.wm_episodes, args.probe_episodes, args.episode_length = 2, 4, 60
         args.seeds = args.seeds[:1]

@@ -127,8 +127,15 @@ def test_the_curve_figure_draws_variants_probed_past_500_updates_with_none_and_t
     path = tmp_path / "representation_curves_cartpole_swingup_builtin.png"
     report.figure_maker(path.name, res)(path)
     assert path.stat().st_size > 10_000
-    with pytest.raises(ValueError, match="no probe rows"):
-        report.figure_maker("representation_curves_walker_walk_builtin.png", res)(tmp_path / "w.png")
+    with pytest.raises(ValueError, match="no representation rows of a task x background 'walker_walk_builtin'"):
+        report.figure_maker("representation_curves_walker_walk_builtin.png", res)
+    # ablation variants stay out of the curves; a background with "_" in its name resolves
+    rows += [dict(_probe_row("btrl_w0.1", 2000, 0, 0.4), overrides=["objective=btrl", "objective.weight=0.1"]),
+             _probe_row("oracle_w10", 500, 0, 0.1, background="my_videos"),
+             _probe_row("oracle_w10", 2000, 0, 0.5, background="my_videos")]
+    assert "btrl_w0.1" not in {r["variant"] for r in report._curve_rows(res, "cartpole_swingup", "builtin")}
+    report.figure_maker("representation_curves_cartpole_swingup_my_videos.png", res)(tmp_path / "mine.png")
+    assert (tmp_path / "mine.png").stat().st_size > 10_000
 
 
 def test_the_improvement_table_is_rliables_probability_between_the_groups_finals():

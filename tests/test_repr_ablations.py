@@ -10,7 +10,7 @@ import pytest
 
 from btrl.analysis import report
 from btrl.analysis.representation import (REPORT_ABLATIONS, ablation_points, ablation_table, ablation_value,
-                                          plot_ablations)
+                                          is_ablation, plot_ablations)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_repr  # noqa: E402
@@ -23,8 +23,8 @@ def test_the_report_optima_are_btrl_defaults_and_every_ablation_variant_composes
     # none (the floor), plain btrl (the optimum of all three axes), then one changed key per variant
     assert args.variants[:2] == ["none", "btrl"]
     labels = [bench_repr.parse_variant(v)[0] for v in args.variants]
-    assert labels == ["none", "btrl", "btrl_w0.01", "btrl_w0.1", "btrl_w1", "btrl_lambda0.001", "btrl_lambda0.1",
-                      "btrl_proj200"]
+    assert labels == ["none", "btrl", "btrl_w0.01", "btrl_w0.1", "btrl_w1", "btrl_w10", "btrl_lambda0.001",
+                      "btrl_lambda0.1", "btrl_proj200"]
     for spec in args.variants[2:]:
         _, overrides = bench_repr.parse_variant(spec)
         key, value = overrides[1].removeprefix("objective.").split("=")
@@ -35,6 +35,12 @@ def test_the_report_optima_are_btrl_defaults_and_every_ablation_variant_composes
     assert bench_repr.parse_args(["--ablations", "--variants", "btrl", "tpc"]).variants[:3] == [
         "btrl", "tpc", "btrl_w0.01:objective=btrl,objective.weight=0.01"]
     assert bench_repr.parse_args([]).variants == list(bench_repr.DEFAULT_VARIANTS)
+    # a variant given and generated (or given twice) trains once; one label with two meanings is an error
+    assert bench_repr.parse_args(["--ablations", "--variants", "btrl:objective=btrl"]).variants.count("btrl") == 0
+    assert len(bench_repr.parse_args(["--ablations", "--variants", "none", "none"]).variants) == len(labels)
+    with pytest.raises(SystemExit):
+        bench_repr.parse_args(["--variants", "btrl_w1:objective=btrl,objective.weight=1", "--ablations",
+                               "--variants", "btrl_w1:objective=btrl,objective.weight=2"])
 
 
 def _row(variant: str, overrides: list[str], seed: int, r2: float, updates: int = 2000,
@@ -67,6 +73,10 @@ def test_a_row_sits_on_an_axis_only_when_it_is_plain_btrl_with_at_most_that_key_
     assert ablation_value(weight, "lambd") is None  # a changed weight is not the λ axis' optimum
     assert ablation_value(_row("p", ["objective=btrl", "objective.target=prior"], 0, 0), "weight") is None
     assert ablation_value(_row("n", ["objective=none"], 0, 0), "weight") is None
+    # an optimum written out is plain BTRL: on every axis, and no ablation row
+    explicit = _row("b", ["objective=btrl", "objective.weight=0.001"], 0, 0)
+    assert [ablation_value(explicit, k) for k in REPORT_ABLATIONS] == [0.001, 0.01, 1000]
+    assert not is_ablation(explicit) and is_ablation(weight)
 
 
 def test_ablation_points_table_and_figure_from_rows(tmp_path):
@@ -78,6 +88,9 @@ def test_ablation_points_table_and_figure_from_rows(tmp_path):
     assert [p[0] for p in points["cheetah_run", "builtin"]["lambd"]] == [0.01, 0.1]
     assert "proj_dim" not in points["cheetah_run", "builtin"]  # the default row alone is no ablation
     assert ablation_points(rows, 500) == {}  # one point per axis at 500
+    # the same run under a second label counts as its seed once
+    twice = ablation_points(rows + [dict(rows[0], variant="btrl_again")], 2000)
+    assert twice["cheetah_run", "builtin"]["weight"][0][4] == 2
     text = ablation_table(rows, 2000)
     assert ("| weight | 0.001 | cheetah_run | builtin | 0.35 (0.30–0.40) | 2 | 0.25 "
             "| best 0.001, collapse above 1 |") in text
@@ -87,6 +100,9 @@ def test_ablation_points_table_and_figure_from_rows(tmp_path):
     assert path.stat().st_size > 20_000
     with pytest.raises(ValueError, match="no ablation rows"):
         plot_ablations(rows, path, 500)
+    with pytest.raises(ValueError, match="no ablation rows at 500"):  # named before anything is drawn
+        report.figure_maker("representation_ablation_500.png", {"representation": {"rows": rows},
+                                                                 "learn_check": {"rows": {}, "runs": []}})
     # btrl-report: the same table and figure from a results file's rows
     res = {"representation": {"rows": rows}, "learn_check": {"rows": {}, "runs": []}}
     assert report.render_table(res, "representation_ablation", " updates=2000").strip() == text

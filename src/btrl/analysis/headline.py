@@ -86,7 +86,8 @@ def table_presets(res) -> str:
 
 def _state_r2(res, variant: str, updates: int, background: str = "builtin") -> dict:
     rows = [r for r in res["representation"]["rows"] if r["variant"] == variant and r.get("updates") == updates
-            and r["task"] == "cartpole_swingup" and r["background"] == background and r["target"] == "state"]
+            and r["task"] == "cartpole_swingup" and r["background"] == background and r["target"] == "state"
+            and representation.data_of(r) == "random"]
     (summary,) = representation.summarize(rows)
     return summary
 

@@ -191,8 +191,8 @@ def table_learn_check_improvement(res: Results, rows: str = "", policy: str = ""
         for name_y, key_y, y in groups[i + 1:]:
             fx, fy = ([learncheck.final(r["evals"]) for r in g] for g in (x, y))
             point, low, high = probability_of_improvement({learncheck.TASK: fx}, {learncheck.TASK: fy})
-            lines.append(f"| {label(name_x, key_x)} | {label(name_y, key_y)} | {', '.join(_fmt(f) for f in fx)} "
-                         f"| {', '.join(_fmt(f) for f in fy)} | {point:.2f} [{low:.2f}, {high:.2f}] |")
+            lines.append(f"| {label(name_x, key_x)} | {label(name_y, key_y)} | {', '.join(_fmt(f, 2) for f in fx)} "
+                         f"| {', '.join(_fmt(f, 2) for f in fy)} | {point:.2f} [{low:.2f}, {high:.2f}] |")
     return "\n".join(lines)
 
 
@@ -258,7 +258,8 @@ def table_random_baseline(res: Results) -> str:
 def _repr_rows(res: Results, updates: str) -> list[dict]:
     """The benchmark's rows at the given update counts, with the model-free controls (updates 0) of their tasks."""
     wanted = {int(u) for u in _split(updates)}
-    rows = [r for r in res["representation"]["rows"] if r.get("updates") in wanted]
+    rows = [r for r in res["representation"]["rows"] if r.get("updates") in wanted
+            and not representation.is_ablation(r)]  # the ablations have their own table and figure
     tasks = {r["task"] for r in rows}
     return rows + [r for r in res["representation"]["rows"] if r.get("updates") == 0 and r["task"] in tasks]
 
@@ -266,12 +267,14 @@ def _repr_rows(res: Results, updates: str) -> list[dict]:
 def _curve_rows(res: Results, task: str, background: str) -> list[dict]:
     """One task x background's rows for its R²-against-updates figure: every variant probed at more than one update
     count (or only past 500), `none` as the floor, and the action controls."""
-    rows = [r for r in res["representation"]["rows"] if (r["task"], r["background"]) == (task, background)]
-    counts: dict[str, set[int]] = {}
+    rows = [r for r in res["representation"]["rows"] if (r["task"], r["background"]) == (task, background)
+            and not representation.is_ablation(r)]
+    counts: dict[tuple[str, str], set[int]] = {}  # per probe dataset: its panel
     for r in rows:
-        counts.setdefault(r["variant"], set()).add(int(r.get("updates") or 0))
-    keep = {v for v, n in counts.items() if len(n) > 1 or max(n) > 500} | {"none"}
-    return [r for r in rows if r["variant"] in keep or representation.is_control(r["variant"])]
+        counts.setdefault((representation.data_of(r), r["variant"]), set()).add(int(r.get("updates") or 0))
+    keep = {k for k, n in counts.items() if len(n) > 1 or max(n) > 500}
+    return [r for r in rows if (representation.data_of(r), r["variant"]) in keep or r["variant"] == "none"
+            or representation.is_control(r["variant"])]
 
 
 def table_representation(res: Results, updates: str = "500", variants: str = "") -> str:
@@ -300,7 +303,8 @@ def table_representation_natural(res: Results, updates: str = "2000", task: str 
     state on eval and on training videos, state@15, reward, leakage; mean over seeds with min–max."""
     summary = {(s["variant"], s["target"]): s for s in representation.summarize(
         [r for r in res["representation"]["rows"] if r.get("updates") == int(updates) and r["task"] == task
-         and r["background"] == background and r.get("data", "random") == data])}
+         and r["background"] == background and r.get("data", "random") == data
+         and not representation.is_ablation(r)])}
     variants = list(dict.fromkeys(v for v, _ in summary))
 
     def cell(v: str, t: str) -> str:
@@ -623,10 +627,17 @@ def figure_maker(name: str, res: Results) -> Callable[[Path], None]:
         draw = learncheck.plot_finals if finals else learncheck.plot_curves
         return lambda path: draw(runs, random_mean, path, title=f"{rows[row]['label']} ({row})")
     if stem.startswith("representation_curves_"):
-        task, _, background = stem.removeprefix("representation_curves_").rpartition("_")
+        # <task>_<background>, matched against the pairs the rows have (a background folder may hold "_")
+        pairs = {f"{r['task']}_{r['background']}": (r["task"], r["background"]) for r in res["representation"]["rows"]}
+        rest = stem.removeprefix("representation_curves_")
+        if rest not in pairs:
+            raise ValueError(f"figure {name}: no representation rows of a task x background {rest!r}")
+        task, background = pairs[rest]
         return lambda path: representation.plot_curves(_curve_rows(res, task, background), path, task, background)
     if stem.startswith("representation_ablation_") and stem.removeprefix("representation_ablation_").isdigit():
         n = int(stem.removeprefix("representation_ablation_"))
+        if not representation.ablation_points(res["representation"]["rows"], n):
+            raise ValueError(f"figure {name}: no ablation rows at {n} updates in results/representation.json")
         return lambda path: representation.plot_ablations(res["representation"]["rows"], path, n)
     if stem.startswith("representation_") and stem.removeprefix("representation_").isdigit():
         updates = stem.removeprefix("representation_")

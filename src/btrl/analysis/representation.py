@@ -265,20 +265,43 @@ def ablation_value(row: dict, key: str) -> float | None:
     """Where a row sits on ablation `key`'s axis: the value of `objective.<key>` of its `objective=btrl` run (the
     report's optimum when not overridden); None for a row that is not plain BTRL with at most that key changed
     (another objective, another key, or any other override such as a reward scale or a prior target)."""
+    overrides = _ablation_overrides(row)
+    if overrides is None:
+        return None
+    value = overrides.pop(key, None)
+    if overrides:
+        return None
+    return REPORT_ABLATIONS[key][0] if value is None else value
+
+
+def _ablation_overrides(row: dict) -> dict[str, float] | None:
+    """A BTRL row's ablation keys that differ from the report's optima ({} for plain BTRL, an optimum written out
+    included); None for a row of another objective or with any other override."""
     overrides = dict(o.split("=", 1) for o in row.get("overrides", []) if "=" in o)
     if overrides.pop("objective", None) != "btrl":
         return None
-    value = overrides.pop(f"objective.{key}", None)
-    if overrides:
-        return None
-    return REPORT_ABLATIONS[key][0] if value is None else float(value)
+    changed: dict[str, float] = {}
+    for name, value in overrides.items():
+        key = name.removeprefix("objective.")
+        if key not in REPORT_ABLATIONS:
+            return None
+        if float(value) != REPORT_ABLATIONS[key][0]:
+            changed[key] = float(value)
+    return changed
+
+
+def is_ablation(row: dict) -> bool:
+    """A row of `--ablations`' changed-key variants (`btrl_w0.1`, ...): kept out of the other tables and figures,
+    which plain `btrl` stays in."""
+    return bool(_ablation_overrides(row))
 
 
 def ablation_points(rows: list[dict], updates: int, target: str = "state", data: str = "random"
                     ) -> dict[tuple[str, str], dict[str, list[tuple[float, float, float, float, int]]]]:
     """Per task x background with a non-default point, per ablation key: [(value, mean, min, max, seeds)] of
     `target` R² at `updates`, values ascending. A key with only the default row is left out."""
-    groups: dict[tuple[str, str, str, float], list[float]] = {}
+    # Per point, per seed: a seed probed twice (two labels of the same run) counts once, its mean.
+    groups: dict[tuple[str, str, str, float], dict[int, list[float]]] = {}
     for r in rows:
         if (r.get("updates") != updates or r["target"] != target or data_of(r) != data
                 or r.get("r2_mean") is None):
@@ -286,9 +309,11 @@ def ablation_points(rows: list[dict], updates: int, target: str = "state", data:
         for key in REPORT_ABLATIONS:
             value = ablation_value(r, key)
             if value is not None:
-                groups.setdefault((r["task"], r["background"], key, value), []).append(r["r2_mean"])
+                groups.setdefault((r["task"], r["background"], key, value), {}).setdefault(
+                    r["seed"], []).append(r["r2_mean"])
     out: dict[tuple[str, str], dict[str, list]] = {}
-    for (task, background, key, value), x in sorted(groups.items()):
+    for (task, background, key, value), by_seed in sorted(groups.items()):
+        x = [float(np.mean(v)) for v in by_seed.values()]
         out.setdefault((task, background), {}).setdefault(key, []).append(
             (value, float(np.mean(x)), float(np.min(x)), float(np.max(x)), len(x)))
     return {tb: {k: p for k, p in keys.items() if len(p) > 1} for tb, keys in out.items()
