@@ -111,6 +111,30 @@ def with_reward_scales(variants: list[tuple[str, list[str]]], scales: list[float
     return out
 
 
+def grid_variants(args: argparse.Namespace) -> list[tuple[str, list[str]]]:
+    """(label, overrides) of every variant this call trains: each at each reward scale, --model-overrides joining
+    its own so that they are in its rows' `overrides` like any other."""
+    return [(label, [*overrides, *args.model_overrides])
+            for label, overrides in with_reward_scales([parse_variant(v) for v in args.variants], args.reward_scales)]
+
+
+def check_labels(variants: list[tuple[str, list[str]]], out: Path) -> None:
+    """Refuse a variant whose label the results file already has with other overrides: its rows would replace those
+    (rows are keyed by label), so a changed --model-overrides or reward scale would overwrite another study's rows."""
+    path = Path(out)
+    if not path.exists():
+        return
+    stored: dict[str, set[tuple[str, ...]]] = {}
+    for row in json.loads(path.read_text()).get("rows", []):
+        stored.setdefault(row["variant"], set()).add(tuple(row.get("overrides", [])))
+    for label, overrides in variants:
+        other = stored.get(label, set()) - {tuple(overrides)}
+        if other:
+            raise SystemExit(f"bench_repr: error: {path} has variant {label!r} with overrides {list(min(other))}; "
+                             f"this call gives it {overrides}. Name this one differently ('name:override,...') "
+                             f"or give another --out")
+
+
 def ablation_variants() -> list[str]:
     """`--ablations`' variants: `btrl` (every key at the report's optimum) and `btrl_<key><value>` per other value."""
     out = ["btrl"]
@@ -340,7 +364,7 @@ def run_one(job: tuple) -> list[dict]:
     torch.set_num_threads(1)
     directory = Path(directory)
     state_supervision, hydra_overrides = split_state_supervision(overrides)
-    cfg = compose([*hydra_overrides, f"task={task}", f"seed={seed}"] + list(args.model_overrides))
+    cfg = compose([*hydra_overrides, f"task={task}", f"seed={seed}"])
     batch, length = cfg.trainer.batch_size, cfg.trainer.batch_length
     if args.quick:
         cfg.model.update(cnn_depth=4, deter=16, stoch=8, hidden=16, reward_units=16)
@@ -499,7 +523,8 @@ def main(argv: list[str] | None = None) -> None:
                                                                                            policies[t])))]
                                                   if t in policies else [])
                   for (t, b), d in datasets.items()}
-    variants = with_reward_scales([parse_variant(v) for v in args.variants], args.reward_scales)
+    variants = grid_variants(args)
+    check_labels(variants, args.out)
     for _, overrides in variants:
         compose(split_state_supervision(overrides)[1])  # a bad override fails here, before anything runs
     ctx = mp.get_context("spawn")

@@ -108,3 +108,20 @@ def test_ablation_points_table_and_figure_from_rows(tmp_path):
     assert report.render_table(res, "representation_ablation", " updates=2000").strip() == text
     report.figure_maker("representation_ablation_2000.png", res)(tmp_path / "from_report.png")
     assert (tmp_path / "from_report.png").stat().st_size > 20_000
+
+
+def test_model_overrides_are_in_the_rows_overrides_and_a_label_stored_with_others_is_refused(tmp_path):
+    args = bench_repr.parse_args(["--variants", "none", "--reward-scales", "1", "100",
+                                  "--model-overrides", "model.free_nats=1.0"])
+    variants = bench_repr.grid_variants(args)
+    assert variants == [("none", ["objective=none", "model.free_nats=1.0"]),
+                        ("none_r100", ["objective=none", "model.reward_scale=100", "model.free_nats=1.0"])]
+    out = tmp_path / "representation.json"
+    bench_repr.check_labels(variants, out)  # no file yet: nothing to clash with
+    out.write_text('{"rows": [' + ", ".join(
+        f'{{"variant": "{label}", "overrides": {list(o)!r}}}'.replace("'", '"') for label, o in
+        [("none", ["objective=none"]), ("tpc", ["objective=tpc"])]) + "]}")
+    # none's rows were made without the extra override: merging would replace them under the same label
+    with pytest.raises(SystemExit, match="has variant 'none' with overrides"):
+        bench_repr.check_labels(variants, out)
+    bench_repr.check_labels([("none", ["objective=none"]), ("tpc", ["objective=tpc"]), ("new", [])], out)
