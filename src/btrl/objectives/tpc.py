@@ -29,6 +29,7 @@ from torch import Tensor, nn
 from btrl.errors import ConfigError
 from btrl.networks import MLP
 from btrl.objectives.base import Objective
+from btrl.world_model.categorical import CategoricalState
 
 if TYPE_CHECKING:
     from btrl.world_model.rssm import LatentState, RSSMState
@@ -81,7 +82,7 @@ class TPCObjective(Objective):
         if T <= self.warm_up:
             raise ConfigError(f"objective=tpc skips the first {self.warm_up} steps: trainer.batch_length must be "
                               f"longer, got {T}")
-        if hasattr(post, "logits"):  # categorical latents (model=dreamer_v3)
+        if isinstance(post, CategoricalState):  # model=dreamer_v3
             total, metrics = self._categorical_terms(post, prior)
         else:
             total, metrics = self._gaussian_terms(embed, post, prior)
