@@ -155,3 +155,21 @@ def test_the_improvement_table_is_rliables_probability_between_the_groups_finals
     assert 0 <= low and high <= 1
     with pytest.raises(ValueError, match="needs two groups"):
         report.render_table(res, "learn_check_improvement", " rows=none_r100_natural policy=mean")
+
+
+def test_the_representation_table_reads_each_row_against_the_best_action_control_when_asked():
+    rows = [dict(_probe_row("none", 500, 0, 0.67, task="cheetah_run"), data="random", final_loss=1.0),
+            dict(_probe_row("none", 500, 1, 0.71, task="cheetah_run"), data="random", final_loss=1.0),
+            dict(_probe_row("actions@15", 0, 0, 0.69, task="cheetah_run"), data="random", final_loss=0.0),
+            dict(_probe_row("actions@50", 0, 0, 0.60, task="cheetah_run"), data="random", final_loss=0.0)]
+    for r in rows:
+        r["updates"] = r["updates"] or 0
+    res = {"representation": {"rows": rows}, "learn_check": {"rows": {}, "runs": []}}
+    plain = report.render_table(res, "representation", " updates=500 variants=none,actions@15,actions@50")
+    assert "best actions@W" not in plain
+    text = report.render_table(res, "representation", " updates=500 variants=none,actions@15,actions@50 controls=yes")
+    (line,) = [x for x in text.splitlines() if x.startswith("| none |")]
+    # natural: mean 0.69 minus the best control 0.69 (actions@15), seeds 0.67 and 0.71 around it
+    assert line.rstrip(" |").endswith("+0.00 (-0.02–+0.02)")
+    with pytest.raises(ValueError, match="controls must be yes or no"):
+        report.render_table(res, "representation", " updates=500 controls=1")

@@ -277,13 +277,16 @@ def _curve_rows(res: Results, task: str, background: str) -> list[dict]:
             or representation.is_control(r["variant"])]
 
 
-def table_representation(res: Results, updates: str = "500", variants: str = "") -> str:
-    """The benchmark's main table (state, state@15, reward, leakage R², clean and natural) at an update count."""
+def table_representation(res: Results, updates: str = "500", variants: str = "", controls: str = "no") -> str:
+    """The benchmark's main table (state, state@15, reward, leakage R², clean and natural) at an update count;
+    controls=yes adds each row's state R² minus the best action-history control's on the same data."""
+    if controls not in ("yes", "no"):
+        raise ValueError(f"controls must be yes or no, got {controls!r}")
     rows = _repr_rows(res, updates)
     if variants:
         keep = set(_split(variants))
         rows = [r for r in rows if r["variant"] in keep]
-    return representation.table(rows)
+    return representation.table(rows, against_controls=controls == "yes")
 
 
 def table_representation_ablation(res: Results, updates: str = "2000") -> str:
