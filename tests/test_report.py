@@ -171,5 +171,8 @@ def test_the_representation_table_reads_each_row_against_the_best_action_control
     (line,) = [x for x in text.splitlines() if x.startswith("| none |")]
     # natural: mean 0.69 minus the best control 0.69 (actions@15), seeds 0.67 and 0.71 around it
     assert line.rstrip(" |").endswith("+0.00 (-0.02–+0.02)")
+    # rows come in the order the variants are named
+    reordered = report.render_table(res, "representation", " updates=500 variants=actions@50,none")
+    assert [x.split("|")[1].strip() for x in reordered.splitlines()[2:]] == ["actions@50", "none"]
     with pytest.raises(ValueError, match="controls must be yes or no"):
         report.render_table(res, "representation", " updates=500 controls=1")

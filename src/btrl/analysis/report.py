@@ -283,9 +283,9 @@ def table_representation(res: Results, updates: str = "500", variants: str = "",
     if controls not in ("yes", "no"):
         raise ValueError(f"controls must be yes or no, got {controls!r}")
     rows = _repr_rows(res, updates)
-    if variants:
-        keep = set(_split(variants))
-        rows = [r for r in rows if r["variant"] in keep]
+    if variants:  # in the order given
+        order = {v: i for i, v in enumerate(_split(variants))}
+        rows = sorted((r for r in rows if r["variant"] in order), key=lambda r: order[r["variant"]])
     return representation.table(rows, against_controls=controls == "yes")
 
 
