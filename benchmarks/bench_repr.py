@@ -125,7 +125,7 @@ def check_labels(variants: list[tuple[str, list[str]]], out: Path) -> None:
     if not path.exists():
         return
     stored: dict[str, set[tuple[str, ...]]] = {}
-    for row in json.loads(path.read_text()).get("rows", []):
+    for row in results.load(path.stem, path.parent).get("rows", []):
         stored.setdefault(row["variant"], set()).add(tuple(row.get("overrides", [])))
     for label, overrides in variants:
         other = stored.get(label, set()) - {tuple(overrides)}

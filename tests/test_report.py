@@ -162,8 +162,6 @@ def test_the_representation_table_reads_each_row_against_the_best_action_control
             dict(_probe_row("none", 500, 1, 0.71, task="cheetah_run"), data="random", final_loss=1.0),
             dict(_probe_row("actions@15", 0, 0, 0.69, task="cheetah_run"), data="random", final_loss=0.0),
             dict(_probe_row("actions@50", 0, 0, 0.60, task="cheetah_run"), data="random", final_loss=0.0)]
-    for r in rows:
-        r["updates"] = r["updates"] or 0
     res = {"representation": {"rows": rows}, "learn_check": {"rows": {}, "runs": []}}
     plain = report.render_table(res, "representation", " updates=500 variants=none,actions@15,actions@50")
     assert "best actions@W" not in plain
