@@ -112,6 +112,25 @@ def test_latent_features_align_the_open_loop_prior_with_its_target_step():
     np.testing.assert_array_equal(latent_features(wm, [ep], horizons=())["posterior"][0], feats["posterior"][0])
 
 
+def test_features_constant_in_training_do_not_blow_up_the_test_score():
+    # Ten features read the 2-d target; five sit (nearly) still on the training set and move on the test
+    # set, like categorical probabilities at the unimix floor that wake up on new footage.
+    rng = np.random.default_rng(0)
+    mix = rng.normal(size=(2, 10))
+
+    def features(y: np.ndarray, still_std: float) -> np.ndarray:
+        informative = y @ mix + rng.normal(size=(len(y), 10))
+        return np.concatenate([informative, 1e-3 + still_std * rng.normal(size=(len(y), 5))], axis=1)
+
+    y_train, y_test = rng.normal(size=(800, 2)), rng.normal(size=(400, 2))
+    x_train, x_test = features(y_train, 1e-6), features(y_test, 0.05)
+    groups = np.repeat(np.arange(8), 100)
+    with_still = linear_probe(x_train, y_train, x_test, y_test, train_groups=groups)["r2_mean"]
+    informative_only = linear_probe(x_train[:, :10], y_train, x_test[:, :10], y_test, train_groups=groups)["r2_mean"]
+    assert informative_only > 0.6  # the setting is readable ...
+    assert abs(with_still - informative_only) < 0.02  # ... and the still features change nothing (unfloored: -1e6)
+
+
 def test_non_finite_features_are_reported_not_raised():
     x = np.ones((20, 3))
     x[4, 1] = np.inf
