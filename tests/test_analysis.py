@@ -341,6 +341,13 @@ def test_probability_of_improvement_by_hand_and_by_rliable():
     # Clearly separated runs: the interval excludes 0.5.
     p, lo, hi = probability_of_improvement({"t": [9, 10, 11, 12]}, {"t": [1, 2, 3, 4]}, n_boot=500)
     assert p == 1.0 and lo > 0.5
+    # The numpy statistic inside rliable's bootstrap equals rliable's own, ties included (small integers tie often).
+    from btrl.analysis.stats import _pairwise_improvement
+
+    rng = np.random.default_rng(0)
+    for shape_x, shape_y in (((3, 2), (4, 2)), ((5, 1), (5, 1)), ((2, 4), (6, 4))):
+        a, b = rng.integers(0, 4, size=shape_x).astype(float), rng.integers(0, 4, size=shape_y).astype(float)
+        assert _pairwise_improvement(a, b) == pytest.approx(metrics.probability_of_improvement(a, b))
 
 
 def test_improvement_table_of_a_multirun(tmp_path):

@@ -175,6 +175,27 @@ def _rliable_interval(scores: tuple[tuple[float, ...], ...], metric: str, n_boot
     return float(points["x"][0]), float(intervals["x"][0, 0]), float(intervals["x"][1, 0])
 
 
+def _pairwise_improvement(x: np.ndarray, y: np.ndarray) -> float:
+    """rliable's probability_of_improvement of (runs_x, tasks) and (runs_y, tasks) matrices, in numpy: per task
+    the Mann-Whitney U / (n_x n_y) with ties counted half, averaged over tasks. Equal to rliable's (tested) and
+    ~100x faster inside its per-sample loop, where scipy's mannwhitneyu costs a millisecond a task."""
+    wins = x[:, None, :] > y[None, :, :]  # (runs_x, runs_y, tasks)
+    ties = x[:, None, :] == y[None, :, :]
+    return float((wins + 0.5 * ties).mean(axis=(0, 1)).mean())
+
+
+@functools.lru_cache(maxsize=4096)  # a notebook asks for the same pair's interval for its table and its figure
+def _rliable_improvement(xs: tuple[tuple[float, ...], ...], ys: tuple[tuple[float, ...], ...], n_boot: int,
+                         ci: float, seed: int) -> tuple[float, float, float]:
+    """rliable's point estimate and stratified-bootstrap interval of P(X > Y) over (runs, tasks) matrices."""
+    with _seeded_global_numpy(seed):
+        points, intervals = _rliable_library().get_interval_estimates(
+            {"xy": [np.asarray(xs, float), np.asarray(ys, float)]},
+            lambda a, b: np.array([_pairwise_improvement(a, b)]), reps=n_boot, confidence_interval_size=ci,
+            random_state=np.random.RandomState(seed))
+    return float(points["xy"][0]), float(intervals["xy"][0, 0]), float(intervals["xy"][1, 0])
+
+
 def probability_of_improvement(x_by_task: Mapping[str, Sequence[float]], y_by_task: Mapping[str, Sequence[float]],
                                n_boot: int = N_BOOT, ci: float = 0.95,
                                seed: int = 0) -> tuple[float, float, float]:
@@ -192,11 +213,7 @@ def probability_of_improvement(x_by_task: Mapping[str, Sequence[float]], y_by_ta
     if len({len(x) for x, _ in pairs}) == 1 and len({len(y) for _, y in pairs}) == 1:
         # (runs x tasks) matrices of X and of Y: rliable's estimate, runs resampled independently per task.
         xs, ys = np.stack([x for x, _ in pairs], axis=1), np.stack([y for _, y in pairs], axis=1)
-        with _seeded_global_numpy(seed):
-            points, intervals = _rliable_library().get_interval_estimates(
-                {"xy": [xs, ys]}, lambda a, b: np.array([poi(a, b)]), reps=n_boot, confidence_interval_size=ci,
-                random_state=np.random.RandomState(seed))
-        return float(points["xy"][0]), float(intervals["xy"][0, 0]), float(intervals["xy"][1, 0])
+        return _rliable_improvement(tuple(map(tuple, xs)), tuple(map(tuple, ys)), n_boot, ci, seed)
     # Tasks with different run counts: rliable's per-task statistic, btrl's resampler.
     point = float(np.mean([poi(x[:, None], y[:, None]) for x, y in pairs]))
     rng = np.random.default_rng(seed)
