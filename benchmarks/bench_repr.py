@@ -50,6 +50,7 @@ time) and, after the run, their figure <figure>_ablation_<updates>.png with the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -452,7 +453,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--probe-episodes", type=int, default=6)
     parser.add_argument("--episode-length", type=int, default=1000, help="env steps per episode")
     parser.add_argument("--model-overrides", nargs="*", default=[], help="extra overrides for every variant")
-    parser.add_argument("--jobs", type=int, default=2, help="processes, one torch thread each")
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="processes, one torch thread each; 0: every run in this process")
     parser.add_argument("--cache", type=Path, default=ROOT / "runs" / "repr_data")
     parser.add_argument("--out", type=Path, default=results.results_dir() / "representation.json",
                         help="the study's results file (rows are merged into it)")
@@ -488,6 +490,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.updates = 3 if args.quick else 500
     if args.probe_at is None:
         args.probe_at = [args.updates]
+    if args.jobs < 0:
+        parser.error(f"--jobs must be >= 0 (0: in this process), got {args.jobs}")
     if min(args.probe_at) < 1:
         parser.error(f"--probe-at counts must be >= 1, got {args.probe_at}")
     args.probe_at = sorted(set(args.probe_at))
@@ -527,12 +531,15 @@ def main(argv: list[str] | None = None) -> None:
     check_labels(variants, args.out)
     for _, overrides in variants:
         compose(split_state_supervision(overrides)[1])  # a bad override fails here, before anything runs
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(max(1, args.jobs), maxtasksperchild=1) as pool:
+    # One fresh process per job (a run's memory goes back with it); --jobs 0 runs them in this one, which spares the
+    # ~10 s start-up of a worker importing torch, MuJoCo and scikit-learn (the tests' tiny grids; a debugger).
+    pool = mp.get_context("spawn").Pool(args.jobs, maxtasksperchild=1) if args.jobs else contextlib.nullcontext()
+    with pool:
+        each = pool.imap_unordered if args.jobs else map
         builds = [(t, b, str(d), args, None) for (t, b), d in datasets.items()]
         builds += [(t, b, folder, args, policies[t]) for (t, b), sets in probe_sets.items() for _, folder in sets[1:]]
         print(f"datasets ({len(builds)}) in {args.cache}", flush=True)
-        pool.map(build_dataset, builds)
+        list(each(build_dataset, builds))
         data_seconds = time.perf_counter() - start
         jobs = [(label, overrides, t, b, s, str(datasets[t, b]), probe_sets[t, b], args) for t in args.tasks
                 for b in args.backgrounds for s in args.seeds for label, overrides in variants]
@@ -552,7 +559,7 @@ def main(argv: list[str] | None = None) -> None:
         if args.report_only:  # what the partial file has, without training the rest
             todo = []
         with partial.open("a") as log:
-            for job_rows in pool.imap_unordered(run_one, todo):
+            for job_rows in each(run_one, todo):
                 log.write("".join(json.dumps(r) + "\n" for r in job_rows))
                 log.flush()
                 rows += job_rows

@@ -60,6 +60,13 @@ def test_state_supervision_is_parsed_out_of_a_variant_and_checked():
         bench_repr.split_state_supervision(["state_supervision=-1"])
 
 
+def test_jobs_zero_means_in_this_process_and_a_negative_count_is_refused(capsys):
+    assert bench_repr.parse_args(["--jobs", "0", "--quick"]).jobs == 0
+    with pytest.raises(SystemExit):
+        bench_repr.parse_args(["--jobs", "-1"])
+    assert "--jobs must be >= 0" in capsys.readouterr().err
+
+
 def test_the_oracle_latent_holds_the_state_that_an_unsupervised_one_does_not(tmp_path):
     oracle, control = _state_r2(tmp_path, 10.0), _state_r2(tmp_path, 0.0)
     print(f"oracle {oracle:.3f}, control {control:.3f}")

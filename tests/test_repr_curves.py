@@ -21,7 +21,7 @@ def bench_repr(tmp_path: Path, *args: str, out: str = "repr.json") -> dict:
     """`bench_repr.py --quick` on cartpole with natural backgrounds, caches and outputs in tmp_path; its results."""
     proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
                            "--backgrounds", "builtin", "--cache", str(tmp_path / "data"), "--out",
-                           str(tmp_path / out), "--figure", str(tmp_path / "repr.png"), "--jobs", "1", *args],
+                           str(tmp_path / out), "--figure", str(tmp_path / "repr.png"), "--jobs", "0", *args],
                           cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return {"rows": json.loads((tmp_path / out).read_text())["rows"], "stdout": proc.stdout}
