@@ -86,14 +86,16 @@ def test_bad_table_names_and_arguments_fail_clearly(tmp_path):
 @pytest.mark.slow
 def test_make_figures_draws_every_figure_the_pages_show_into_a_fresh_folder(tmp_path):
     out = tmp_path / "figures"
-    proc = run_report("--figures", str(out))
+    proc = run_report("--figures", str(out), "--no-tables")  # the tables: test_every_table_in_the_pages_...
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     shown = report.shown_figures(report.pages(ROOT))
     assert shown and {p.name for p in out.iterdir()} == set(shown)
     assert all((out / name).stat().st_size > 5_000 for name in shown)
     # Only figures a page shows are kept in the repository, and every shown one is there.
     assert {p.name for p in (ROOT / "docs" / "figures").glob("*.png")} == set(shown)
-    assert "tables rewritten" not in proc.stdout  # the pages already held what the data gives
+    assert "tables rewritten" not in proc.stdout
+    refused = run_report("--no-figures", "--no-tables")
+    assert refused.returncode == 2 and "nothing to do" in refused.stderr
 
 
 def test_results_files_keep_one_layout_and_merge_by_key(tmp_path):

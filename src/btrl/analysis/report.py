@@ -690,6 +690,7 @@ def main(argv: list[str] | None = None) -> int:
                         "exit 1 naming those that differ")
     parser.add_argument("--figures", type=Path, default=None, help="folder for the figures (default: docs/figures)")
     parser.add_argument("--no-figures", action="store_true", help="tables only")
+    parser.add_argument("--no-tables", action="store_true", help="figures only (the pages are left as they are)")
     parser.add_argument("--only", nargs="*", default=None, metavar="NAME", help="only these figures (file names)")
     parser.add_argument("--results", type=Path, default=None, help="results folder (default: results/)")
     parser.add_argument("--root", type=Path, default=None, help="project root (default: this checkout's)")
@@ -703,7 +704,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"btrl-report: {'all tables match' if not stale else f'{len(stale)} table(s) differ'} "
               "(btrl-report rewrites them)")
         return 1 if stale else 0
-    for path in pages(root):
+    if args.no_figures and args.no_tables:
+        parser.error("--no-figures and --no-tables together leave nothing to do")
+    for path in pages(root) if not args.no_tables else ():
         text = path.read_text()
         new = render_page(text, res)
         if new != text:
