@@ -113,14 +113,15 @@ def test_latent_features_align_the_open_loop_prior_with_its_target_step():
 
 
 def test_features_constant_in_training_do_not_blow_up_the_test_score():
-    # Ten features read the 2-d target; five sit (nearly) still on the training set and move on the test
-    # set, like categorical probabilities at the unimix floor that wake up on new footage.
+    # Ten features read the 2-d target; twenty, most of them (so the median std is one of theirs), sit (nearly)
+    # still on the training set and move on the test set, like categorical probabilities at the unimix floor
+    # that wake up on new footage.
     rng = np.random.default_rng(0)
     mix = rng.normal(size=(2, 10))
 
     def features(y: np.ndarray, still_std: float) -> np.ndarray:
         informative = y @ mix + rng.normal(size=(len(y), 10))
-        return np.concatenate([informative, 1e-3 + still_std * rng.normal(size=(len(y), 5))], axis=1)
+        return np.concatenate([informative, 1e-3 + still_std * rng.normal(size=(len(y), 20))], axis=1)
 
     y_train, y_test = rng.normal(size=(800, 2)), rng.normal(size=(400, 2))
     x_train, x_test = features(y_train, 1e-6), features(y_test, 0.05)

@@ -32,10 +32,11 @@ import torch
 ALPHAS = tuple(np.logspace(-2, 5, 15))
 # A test target whose std is below this (relative to max(1, |mean|)) cannot be scored: reported as skipped.
 MIN_TEST_STD = 1e-6
-# A feature's standardising scale is at least this fraction of the median feature std. A feature that is
-# (nearly) constant on the training set carries nothing to learn, but dividing by its tiny std makes any
+# A feature's standardising scale is at least this fraction of the root-mean-square feature std. A feature that
+# is (nearly) constant on the training set carries nothing to learn, but dividing by its tiny std makes any
 # movement on the test set enormous: a categorical latent's class probabilities resting at the unimix floor
-# turned a state R² into -51 that way. Features of ordinary spread are untouched.
+# turned a state R² into -51 that way. Most of such a latent's features rest there, so the median std is one of
+# theirs; the RMS is set by the features that move. Features of ordinary spread are untouched.
 MIN_FEATURE_SCALE = 1e-2
 BACKGROUND_SIZE = 8  # side of the grey background copy the leakage probe predicts
 
@@ -66,7 +67,7 @@ def linear_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, t
     the target.
 
     Features and targets are standardised with the training set's statistics (a feature's scale floored at
-    MIN_FEATURE_SCALE x the median feature std, so near-constant features are not blown up); the penalty is chosen by
+    MIN_FEATURE_SCALE x the RMS feature std, so near-constant features are not blown up); the penalty is chosen by
     cross-validation on the training set alone, folds by `train_groups` (episode ids) so that the frames of
     one episode are never on both sides (with None: efficient leave-one-out). R² is against the test
     targets' own mean, so it is negative when the probe is worse than predicting that mean. Test targets of
@@ -89,7 +90,7 @@ def linear_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, t
                 "n_train": len(train_x), "n_test": len(test_x), "target_std": [float(v) for v in test_y.std(0)],
                 "error": "non-finite features"}
     scaler = StandardScaler().fit(train_x)
-    scaler.scale_ = np.maximum(scaler.scale_, MIN_FEATURE_SCALE * np.median(scaler.scale_))
+    scaler.scale_ = np.maximum(scaler.scale_, MIN_FEATURE_SCALE * np.sqrt(np.mean(scaler.scale_ ** 2)))
     y_mean, y_std = train_y.mean(0), train_y.std(0)
     y_std = np.where(y_std > 0, y_std, 1.0)
     folds = episode_folds(np.asarray(train_groups)) if train_groups is not None else None
