@@ -203,7 +203,6 @@ def probability_of_improvement(x_by_task: Mapping[str, Sequence[float]], y_by_ta
 
     Each task's runs of X and of Y are resampled with replacement, separately, in every bootstrap sample.
     """
-    poi = _rliable_metrics().probability_of_improvement
     tasks = sorted(set(x_by_task) & set(y_by_task))
     pairs = [(np.asarray(x_by_task[t], float), np.asarray(y_by_task[t], float)) for t in tasks
              if len(x_by_task[t]) and len(y_by_task[t])]
@@ -215,7 +214,7 @@ def probability_of_improvement(x_by_task: Mapping[str, Sequence[float]], y_by_ta
         xs, ys = np.stack([x for x, _ in pairs], axis=1), np.stack([y for _, y in pairs], axis=1)
         return _rliable_improvement(tuple(map(tuple, xs)), tuple(map(tuple, ys)), n_boot, ci, seed)
     # Tasks with different run counts: rliable's per-task statistic, btrl's resampler.
-    point = float(np.mean([poi(x[:, None], y[:, None]) for x, y in pairs]))
+    point = float(np.mean([_pairwise_improvement(x[:, None], y[:, None]) for x, y in pairs]))
     rng = np.random.default_rng(seed)
     boot = np.zeros(n_boot)
     for x, y in pairs:  # the same statistic, vectorised over resamples: U / (n_x n_y), ties count half
