@@ -290,15 +290,21 @@ def check_overrides(args: list[str], conf_dir: Path = CONF_DIR) -> DictConfig | 
             raise ConfigError(_first_line(error)) from None
 
     with initialize_config_dir(str(conf_dir), version_base="1.3", job_name="btrl_check"):
-        base = OmegaConf.to_container(composed(structural), resolve=False)
+        # One composition when the command line is good (every btrl-train pays this before Hydra composes
+        # again); the group choices alone only when it fails or a key is unknown, to name close matches.
+        try:
+            full = composed(structural + plain)
+        except ConfigError:
+            full = None
+        tree = OmegaConf.to_container(full if full is not None else composed(structural), resolve=False)
         for key in plain_keys:
-            if not _has_key(base, key):
-                valid = sorted(set(_dotted_keys(base)))
+            if not _has_key(tree, key):
+                valid = sorted(set(_dotted_keys(tree)))
                 # A bare last part (steps=1000) means the keys that end in it (trainer.steps).
                 ending = [k for k in valid if k.endswith("." + key)]
                 hint = f" (did you mean: {', '.join(ending[:3])}?)" if ending else suggest(key, valid)
                 raise ConfigError(f"unknown config key {key!r}{hint}; to add a new key write +{key}=...")
-        return composed(structural + plain)
+        return full if full is not None else composed(structural + plain)
 
 
 def _first_line(error: BaseException) -> str:
