@@ -176,7 +176,7 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
     out, figure = tmp_path / "repr.json", tmp_path / "repr.png"
     proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
                            "--variants", "dreamer", "cvrl", "--cache", str(tmp_path / "data"), "--out", str(out),
-                           "--figure", str(figure), "--jobs", "1", "--controls", "3"],
+                           "--figure", str(figure), "--jobs", "0", "--controls", "3"],
                           cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(out.read_text())
@@ -197,12 +197,13 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
     assert not (tmp_path / "data" / "repr.partial.jsonl").exists()  # merged into the results file
     assert {r["updates"] for r in report["rows"]} == {3, 0}  # the update count (0: the model-free controls)
     # A second call merges: its rows replace those of the same key, other rows stay (bare --controls: no controls,
-    # where the default adds actions@15 and actions@50). It runs in this process (--jobs 0), the clean frames only.
+    # where the default adds actions@15 and actions@50). The clean frames only, in a worker process (--jobs 1: the
+    # pool path, one spawned worker per job; the first call ran its jobs in this process).
     report["rows"].append({**report["rows"][0], "variant": "kept", "r2_mean": 0.5})
     out.write_text(json.dumps(report))
     proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
                            "--variants", "dreamer", "--cache", str(tmp_path / "data"), "--out", str(out),
-                           "--figure", str(figure), "--jobs", "0", "--backgrounds", "none", "--controls"],
+                           "--figure", str(figure), "--jobs", "1", "--backgrounds", "none", "--controls"],
                           cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     merged = json.loads(out.read_text())

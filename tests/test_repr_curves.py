@@ -110,7 +110,7 @@ def test_the_table_keeps_datasets_apart_and_reads_each_against_the_best_action_c
 def test_action_controls_are_on_by_default_for_every_task(tmp_path):
     proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--report-only", "--tasks",
                            "cartpole_swingup", "cheetah_run", "--variants", "none", "--cache", str(tmp_path / "data"),
-                           "--out", str(tmp_path / "repr.json"), "--figure", str(tmp_path / "repr.png")],
+                           "--out", str(tmp_path / "repr.json"), "--figure", str(tmp_path / "repr.png"), "--jobs", "0"],
                           cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = json.loads((tmp_path / "repr.json").read_text())["rows"]
