@@ -21,6 +21,7 @@ from btrl.world_model.categorical import (CategoricalRSSM, CategoricalState, str
                                           unimix_logits)
 from btrl.world_model.dreamer_v3 import DreamerV3WorldModel
 from cli import ROOT, cli_env, train
+from hydra_update import synthetic_batch, update_once
 
 L, C, D = 4, 4, 16  # latents, classes, deter: model=dreamer_v3_tiny's sizes
 OBJECTIVES = ("dreamer", "cvrl", "btrl", "btrl_r2", "tpc", "none")
@@ -313,7 +314,7 @@ def test_tpc_code_embed_is_refused_with_categorical_latents():
     cfg = check_overrides(["experiment=smoke", "model=dreamer_v3_tiny", "objective=tpc", "objective.code=embed"])
     with pytest.raises(ConfigError, match="code=embed"):
         agent = build_agent(cfg, action_dim=2)
-        agent.training_step(_batch(cfg.trainer.batch_size, cfg.trainer.batch_length))
+        agent.training_step(synthetic_batch(cfg.trainer.batch_size, cfg.trainer.batch_length))
 
 
 def test_v3_reconstruction_is_the_summed_squared_error():
@@ -334,51 +335,22 @@ def test_v3_reconstruction_is_the_summed_squared_error():
 
 
 # ------------------------------------------------------------------------------------------ Hydra × update
-def _batch(B: int, T: int, action_dim: int = 2) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(1)
-    return {"obs": torch.randint(0, 255, (B, T, 64, 64, 3), dtype=torch.uint8, generator=g),
-            "action": torch.rand(B, T, action_dim, generator=g) * 2 - 1, "reward": torch.rand(B, T, generator=g),
-            "is_first": torch.zeros(B, T, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True)}
-
-
 @pytest.mark.parametrize("behavior", ["dreamer_v1", "dreamer_v3"])
 @pytest.mark.parametrize("objective", OBJECTIVES)
 def test_every_objective_and_behaviour_updates_a_v3_model(objective, behavior):
     """experiment=smoke model=dreamer_v3_tiny composes through Hydra for every objective × behaviour, and one
     Trainer update (a logging one: diagnostics included) has finite losses and changes the world model, the actor
     and the critic."""
-    import types
-
-    from btrl.config_checks import check_overrides, validate
-    from btrl.restore import build_agent
-    from btrl.trainer import Trainer
-
-    cfg = check_overrides(["experiment=smoke", "model=dreamer_v3_tiny", f"objective={objective}",
-                           f"behavior={behavior}"])
-    validate(cfg)
-    torch.manual_seed(0)
-    agent = build_agent(cfg, action_dim=2)
+    agent, logged, changed = update_once(["experiment=smoke", "model=dreamer_v3_tiny", f"objective={objective}",
+                                          f"behavior={behavior}"])
     wm = agent.world_model
     assert isinstance(wm, DreamerV3WorldModel) and isinstance(wm.rssm, CategoricalRSSM)
     assert (wm.rssm.latents, wm.rssm.classes, wm.rssm.deter_dim) == (L, C, D)
     assert wm.objective.networks == "v3"
     if objective == "dreamer":
         assert isinstance(wm.objective.decoder, NormConvDecoder)
-    B, T = cfg.trainer.batch_size, cfg.trainer.batch_length
-    trainer = Trainer(device="cpu", batch_size=B, batch_length=T, log_every=1)
-    trainer.agent = agent
-    trainer.optimizers = agent.configure_optimizers()
-    trainer.replay = types.SimpleNamespace(sample=lambda b, t: _batch(b, t))
-    logged = {}
-    trainer.loggers = types.SimpleNamespace(log_scalars=lambda values, step: logged.update(values),
-                                            log_image=lambda *a, **k: None)
-    before = {n: p.detach().clone() for n, p in agent.named_parameters()}
-    trainer.update()
-    assert trainer.skipped_updates == 0 and trainer.update_step == 1
     for key in ("loss/model", "loss/kl", "loss/reward", "loss/objective", "loss/actor", "loss/critic"):
         assert np.isfinite(logged[key]), (key, logged[key])
-    changed = {n.split(".")[1]  # world_model.<part>... / behavior.<part>...
-               for n, p in agent.named_parameters() if not torch.equal(before[n], p.detach())}
     assert {"encoder", "rssm", "reward_head", "actor", "critic"} <= changed, changed
     # The objective's own networks (decoder, projectors) learn too; tpc (code=posterior) and none have none.
     has_networks = any(True for _ in wm.objective.parameters())

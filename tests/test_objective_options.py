@@ -222,8 +222,7 @@ def test_free_nats_modes():
                    free_nats_mode="sequence")
 
 
-# ------------------------------------------------------------------------------------------ through the CLI
-@pytest.mark.slow
+# ------------------------------------------------------------------------------------------ through Hydra
 @pytest.mark.parametrize("overrides", [
     ("objective=none",),
     ("objective=tpc",),
@@ -231,11 +230,27 @@ def test_free_nats_modes():
     ("objective=cvrl", "objective.target=prior"),
     ("objective=btrl", "objective.target=prior", "model.kl_balance=dreamerv3", "model.free_nats_mode=step"),
 ])
-def test_new_options_train_end_to_end(tmp_path, overrides):
+def test_new_options_compose_and_one_trainer_update_trains_the_model(overrides):
+    """Each option composes with experiment=smoke as btrl-train's command line, and one logging Trainer update has
+    finite losses and moves the world model and the behaviour; the objective's own networks learn where it has any."""
+    from hydra_update import update_once
+
+    agent, logged, changed = update_once(["experiment=smoke", *overrides])
+    for key in ("loss/model", "loss/kl", "loss/reward", "loss/objective", "loss/actor", "loss/critic"):
+        assert math.isfinite(logged[key]), (key, logged[key])
+    assert {"encoder", "rssm", "reward_head", "actor", "critic"} <= changed, changed
+    has_networks = any(True for _ in agent.world_model.objective.parameters())
+    assert ("objective" in changed) == has_networks
+
+
+@pytest.mark.slow
+def test_the_most_combined_option_trains_end_to_end_through_the_cli(tmp_path):
+    """The real btrl-train on the real env: the prior-target BT objective with DreamerV3's KL split per step."""
     from cli import read_metrics, train
 
     run_dir = tmp_path / "run"
-    train("experiment=smoke", *overrides, f"hydra.run.dir={run_dir}")
+    train("experiment=smoke", "objective=btrl", "objective.target=prior", "model.kl_balance=dreamerv3",
+          "model.free_nats_mode=step", f"hydra.run.dir={run_dir}")
     losses = [m["loss/model"] for m in read_metrics(run_dir) if "loss/model" in m]
     assert losses and all(math.isfinite(v) for v in losses)
 
