@@ -32,6 +32,10 @@ probed after each listed update count (rows carry `updates`; `run_updates` is th
 updates are those of a run of N updates (same seed, same batches), so a curve's point replaces a point run's
 row of the same count. Figure per task x background: <figure>_curves_<task>_<background>.png (plot_curves).
 
+A long run survives a stop: every `--checkpoint-every` updates (250) it saves its model, optimiser, RNG streams and
+the rows probed so far under <cache>/checkpoints/, and the same call made again continues each unfinished run from
+its last checkpoint with the updates it would have made anyway (finished runs are skipped via the partial file).
+
 Probe datasets (`data` in the rows): `random`, the held random actions above, and with `--policy-run RUN_DIR`
 (a trained run of the task, e.g. experiment=cpu_best) `policy:<run name>`: probe-train and probe-test episodes
 in which that run's actor (its evaluation policy) acts on the *clean* frames of the same physics while the
@@ -98,6 +102,18 @@ def _job_keys(job: tuple) -> set[tuple]:
     label, overrides, task, background, seed, _, probe_sets, args = job
     return {(label, tuple(overrides), task, background, seed, max(args.probe_at), n, data)
             for n in args.probe_at for data, _ in probe_sets}
+
+
+def checkpoint_path(job: tuple) -> Path:
+    """Where a job's run keeps its checkpoint (--checkpoint-every) until its rows are in the partial file: named by
+    everything that makes the run, so a changed variant, dataset, quick size or probe schedule never resumes it."""
+    import hashlib
+
+    label, overrides, task, background, seed, directory, probe_sets, args = job
+    identity = json.dumps([label, overrides, task, background, seed, directory, probe_sets, args.probe_at,
+                           args.quick, args.model_overrides])
+    digest = hashlib.sha1(identity.encode()).hexdigest()[:10]
+    return Path(args.cache) / "checkpoints" / f"{label}_{task}_{background}_s{seed}_{digest}.pt"
 
 
 def with_reward_scales(variants: list[tuple[str, list[str]]], scales: list[float]) -> list[tuple[str, list[str]]]:
@@ -299,13 +315,18 @@ def load_set(directory: Path, name: str) -> list[dict]:
 # ------------------------------------------------------------------------------------------- one run
 def train_world_model(world_model, replay, updates: int, batch: int, length: int, lr: float, eps: float,
                       clip: float, precision: str, seed: int, state_supervision: float = 0.0,
-                      on_update: Callable[[int, list[float]], None] | None = None) -> list[float]:
+                      on_update: Callable[[int, list[float]], None] | None = None, checkpoint: Path | None = None,
+                      checkpoint_every: int = 0, extra: dict | None = None) -> list[float]:
     """Offline world-model training on `replay` as the Trainer does it; returns the model loss per update.
 
     state_supervision > 0: the oracle (split_state_supervision); its head's MSE on the state, standardised
     with the replay's statistics, is added with that weight and its head is trained with the model.
     on_update(n, losses): called after update n (1-based), e.g. to probe the model there; it must leave the
     model's weights and the RNGs the training draws from alone.
+    checkpoint, checkpoint_every: after every `checkpoint_every`-th update (and its on_update) the model, optimiser,
+    losses, both RNG streams and `extra` (the caller's own state, e.g. the rows probed so far) go to `checkpoint`;
+    a call that finds the file continues from it (restoring `extra` in place), with the updates an uninterrupted
+    run would have made. The caller deletes it once the run's results are safe.
     """
     import torch
 
@@ -322,8 +343,21 @@ def train_world_model(world_model, replay, updates: int, batch: int, length: int
         params += list(head.parameters())
         keys = (*KEYS, "state")
     optimizer = torch.optim.Adam(params, lr=lr, eps=eps)
-    losses = []
-    for _ in range(updates):
+    losses: list[float] = []
+    if checkpoint is not None and checkpoint.exists():
+        saved = torch.load(checkpoint, weights_only=False)
+        world_model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        if head is not None:
+            head.load_state_dict(saved["head"])
+        losses = saved["losses"]
+        torch.set_rng_state(saved["torch_rng"])
+        replay.sampling_state = saved["replay_rng"]
+        if extra is not None:
+            extra.clear()
+            extra.update(saved["extra"])
+        print(f"  resuming {checkpoint.name} at update {len(losses)} of {updates}", flush=True)
+    for _ in range(len(losses), updates):
         data = {k: torch.as_tensor(v) for k, v in replay.sample(batch, length, keys=keys).items()}
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
             loss, _, post = world_model.loss(data)
@@ -338,6 +372,14 @@ def train_world_model(world_model, replay, updates: int, batch: int, length: int
         losses.append(float(loss.detach()))
         if on_update is not None:
             on_update(len(losses), losses)
+        n = len(losses)
+        if checkpoint is not None and checkpoint_every and n % checkpoint_every == 0 and n < updates:
+            checkpoint.parent.mkdir(parents=True, exist_ok=True)
+            saved = {"model": world_model.state_dict(), "optimizer": optimizer.state_dict(),
+                     "head": None if head is None else head.state_dict(), "losses": losses,
+                     "torch_rng": torch.get_rng_state(), "replay_rng": replay.sampling_state, "extra": extra or {}}
+            torch.save(saved, checkpoint.with_suffix(".tmp"))
+            checkpoint.with_suffix(".tmp").replace(checkpoint)  # whole or not at all, if killed while writing
     return losses
 
 
@@ -379,26 +421,29 @@ def run_one(job: tuple) -> list[dict]:
     backgrounds = None if background == "none" else (get_source(background), "train", "eval", 64, 512)
     sets = {data: (load_set(Path(d), "probe_train"), load_set(Path(d), "probe_test")) for data, d in probe_sets}
     counts, run_updates = set(args.probe_at), max(args.probe_at)
-    rows: list[dict] = []
-    clock = {"start": time.perf_counter(), "probing": 0.0}
+    # What a resumed run takes back from its checkpoint: the rows of the counts probed so far, the training time.
+    state: dict = {"rows": [], "train_seconds": 0.0}
+    clock = {"last": time.perf_counter()}
 
     def probe(n: int, losses: list[float]) -> None:
+        start = time.perf_counter()
+        state["train_seconds"] += start - clock["last"]
+        clock["last"] = start
         if n not in counts:
             return
-        start = time.perf_counter()
-        train_seconds = start - clock["start"] - clock["probing"]
+        train_seconds = state["train_seconds"]
         # On a forked torch RNG, and the replay samples from its own generator: the updates after a probe are those
         # of an unprobed run, so a curve's point at n is the model of an n-update run.
         with torch.random.fork_rng():
             results = {data: probe_world_model(world_model, train, test, (1, 15), backgrounds)
                        for data, (train, test) in sets.items()}
-        probe_seconds = time.perf_counter() - start
-        clock["probing"] += probe_seconds
+        clock["last"] = time.perf_counter()
+        probe_seconds = clock["last"] - start
         for data, by_target in results.items():
             for target, r in by_target.items():
-                rows.append(_row(label, overrides, task, background, seed, data, target, r, updates=n,
-                                 run_updates=run_updates, final_loss=float(np.mean(losses[-20:])),
-                                 train_seconds=train_seconds, probe_seconds=probe_seconds / len(results)))
+                state["rows"].append(_row(label, overrides, task, background, seed, data, target, r, updates=n,
+                                          run_updates=run_updates, final_loss=float(np.mean(losses[-20:])),
+                                          train_seconds=train_seconds, probe_seconds=probe_seconds / len(results)))
             print(f"  {label:<14} {task:<17} {background:<8} seed {seed} {data} @ {n}: "
                   + "  ".join(f"{target} {r['r2_mean']:.2f}" for target, r in by_target.items()
                               if r["r2_mean"] is not None) + f"  ({train_seconds:.0f} s train)", flush=True)
@@ -408,8 +453,14 @@ def run_one(job: tuple) -> list[dict]:
     clip = cfg.agent.grad_clip if cfg.agent.get("model_clip") is None else cfg.agent.model_clip
     train_world_model(world_model, replay, run_updates, batch, length, cfg.agent.model_lr, eps,
                       clip, resolve_precision(cfg.trainer.precision, torch.device("cpu")), seed,
-                      state_supervision, on_update=probe)
-    return rows
+                      state_supervision, on_update=probe, checkpoint=checkpoint_path(job),
+                      checkpoint_every=args.checkpoint_every, extra=state)
+    return state["rows"]
+
+
+def _run_job(job: tuple) -> tuple[tuple, list[dict]]:
+    """run_one for the pool, whose results come back in the order they finish: (the job, its rows)."""
+    return job, run_one(job)
 
 
 def control_rows(task: str, background: str, directory: Path, windows: list[int], data: str = "random") -> list[dict]:
@@ -464,6 +515,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--controls", nargs="*", type=int, default=list(DEFAULT_CONTROLS),
                         help="action-history windows W: the model-free control rows actions@W (default 15 50; "
                              "--controls alone: none)")
+    parser.add_argument("--checkpoint-every", type=int, default=250, metavar="N",
+                        help="each run saves its state to <cache>/checkpoints/ every N updates, and a run of a call "
+                             "made again after a crash or a stop continues from there (default 250; 0: never)")
     parser.add_argument("--quick", action="store_true", help="tiny model and dataset, a few updates (tests)")
     args = parser.parse_args(argv)
     if args.variants is None:
@@ -490,6 +544,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.updates = 3 if args.quick else 500
     if args.probe_at is None:
         args.probe_at = [args.updates]
+    if args.checkpoint_every < 0:
+        parser.error(f"--checkpoint-every must be >= 0 (0: never), got {args.checkpoint_every}")
     if args.jobs < 0:
         parser.error(f"--jobs must be >= 0 (0: in this process), got {args.jobs}")
     if min(args.probe_at) < 1:
@@ -559,9 +615,10 @@ def main(argv: list[str] | None = None) -> None:
         if args.report_only:  # what the partial file has, without training the rest
             todo = []
         with partial.open("a") as log:
-            for job_rows in each(run_one, todo):
+            for job, job_rows in each(_run_job, todo):
                 log.write("".join(json.dumps(r) + "\n" for r in job_rows))
                 log.flush()
+                checkpoint_path(job).unlink(missing_ok=True)  # its rows are safe: a later call skips the run
                 rows += job_rows
     for (task, background), sets in probe_sets.items() if args.controls else ():
         for data, folder in sets:

@@ -71,3 +71,64 @@ def test_the_oracle_latent_holds_the_state_that_an_unsupervised_one_does_not(tmp
     oracle, control = _state_r2(tmp_path, 10.0), _state_r2(tmp_path, 0.0)
     print(f"oracle {oracle:.3f}, control {control:.3f}")
     assert oracle > 0.6 and oracle > control + 0.2
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("supervision", [0.0, 1.0])
+def test_a_run_stopped_after_a_checkpoint_and_resumed_makes_the_updates_of_an_unstopped_run(tmp_path, supervision):
+    """--checkpoint-every: killed after update 5 with a checkpoint at 4, a fresh process's call (new model, new
+    replay) continues from update 4 and ends with the losses, weights and caller state of a run never stopped."""
+    def fresh() -> tuple[WorldModel, EpisodeReplay]:
+        replay = EpisodeReplay(tmp_path / "wm", capacity_frames=10**6, seed=3)
+        if not replay.total_episodes:
+            for episode in _square_episodes(np.random.default_rng(0), 3):
+                replay.add_episode(episode)
+        else:
+            replay.load()
+        torch.manual_seed(3)
+        model = WorldModel((3, 64, 64), 1, lambda **kw: NoObjective(**kw), cnn_depth=4, deter=16, stoch=8,
+                           hidden=16, reward_units=16, reward_layers=1)
+        return model, replay
+
+    def train(on_update=None, checkpoint=None, extra=None) -> tuple[WorldModel, list[float]]:
+        model, replay = fresh()
+        losses = bench_repr.train_world_model(model, replay, 8, 4, 8, 3e-3, 1e-5, 100.0, "float32", 3,
+                                              state_supervision=supervision, on_update=on_update,
+                                              checkpoint=checkpoint, checkpoint_every=2, extra=extra)
+        return model, list(losses)
+
+    whole, whole_losses = train()
+    checkpoint = tmp_path / "ckpt" / "run.pt"
+    seen: dict = {"probed": []}
+
+    def stop_after_five(n: int, losses: list[float]) -> None:
+        seen["probed"].append(n)  # the caller's own state, saved with each checkpoint
+        if n == 5:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        train(stop_after_five, checkpoint, seen)
+    assert checkpoint.exists() and not checkpoint.with_suffix(".tmp").exists()
+    assert torch.load(checkpoint, weights_only=False)["losses"] == pytest.approx(whole_losses[:4], abs=0)
+    resumed_state: dict = {}
+    resumed, resumed_losses = train(lambda n, losses: resumed_state["probed"].append(n), checkpoint, resumed_state)
+    assert resumed_losses == whole_losses  # bit for bit: the same batches and the same steps
+    for (name, a), b in zip(whole.state_dict().items(), resumed.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+    assert resumed_state["probed"] == [1, 2, 3, 4, 5, 6, 7, 8]  # the saved calls 1-4, then 5-8 after the resume
+
+
+def test_checkpoint_every_is_checked_and_names_the_run(tmp_path):
+    args = bench_repr.parse_args(["--quick", "--cache", str(tmp_path)])
+    assert args.checkpoint_every == 250
+    with pytest.raises(SystemExit):
+        bench_repr.parse_args(["--checkpoint-every", "-1"])
+    job = ("none", ["objective=none"], "cartpole_swingup", "none", 0, "data", [("random", "data")], args)
+    other = ("none", ["objective=none"], "cartpole_swingup", "none", 1, "data", [("random", "data")], args)
+    path = bench_repr.checkpoint_path(job)
+    assert path.parent == tmp_path / "checkpoints" and path.name.startswith("none_cartpole_swingup_none_s0_")
+    assert path != bench_repr.checkpoint_path(other)  # another seed, another run
+    assert path == bench_repr.checkpoint_path(job)

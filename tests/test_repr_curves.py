@@ -123,7 +123,9 @@ def test_action_controls_are_on_by_default_for_every_task(tmp_path):
 
 @pytest.mark.slow
 def test_probe_at_two_counts_probes_one_run_twice_and_matches_a_run_of_the_first_count(tmp_path):
-    curve = bench_repr(tmp_path, "--variants", "none", "--probe-at", "2", "4", "--controls")
+    # A checkpoint after every update: it changes nothing the run computes, and is gone once the rows are stored.
+    curve = bench_repr(tmp_path, "--variants", "none", "--probe-at", "2", "4", "--controls", "--checkpoint-every", "1")
+    assert (tmp_path / "data" / "checkpoints").is_dir() and not list((tmp_path / "data" / "checkpoints").iterdir())
     rows = curve["rows"]
     assert {(r["updates"], r["run_updates"], r["data"]) for r in rows} == {(2, 4, "random"), (4, 4, "random")}
     assert {r["target"] for r in rows if r["updates"] == 2} == {r["target"] for r in rows if r["updates"] == 4}

@@ -234,6 +234,15 @@ class EpisodeReplay:
         """Restart the sampling stream: the next samples are those of a fresh replay made with `seed`."""
         self._rng = np.random.default_rng(seed)
 
+    @property
+    def sampling_state(self) -> dict:
+        """Where the sampling stream is (its generator's state): saved with a checkpoint, set to continue it."""
+        return self._rng.bit_generator.state
+
+    @sampling_state.setter
+    def sampling_state(self, state: dict) -> None:
+        self._rng.bit_generator.state = state
+
     def sample(self, batch_size: int, length: int, keys: tuple[str, ...] = KEYS) -> dict[str, np.ndarray]:
         """Return `batch_size` windows of `length` consecutive steps, each from one episode: arrays (B, T, ...).
 
