@@ -176,3 +176,21 @@ def test_the_representation_table_reads_each_row_against_the_best_action_control
     assert [x.split("|")[1].strip() for x in reordered.splitlines()[2:]] == ["actions@50", "none"]
     with pytest.raises(ValueError, match="controls must be yes or no"):
         report.render_table(res, "representation", " updates=500 controls=1")
+
+
+def test_the_update_count_tables_keep_to_the_random_dataset_and_a_policy_one_has_its_own():
+    """A policy dataset's rows (and its action controls) stay out of `representation updates=N` and its figure,
+    which are the random-action dataset's; `representation_natural data=policy:<run>` shows them."""
+    policy = "policy:best_run"
+    rows = [dict(_probe_row("none", 500, 0, 0.10), data="random", final_loss=1.0),
+            dict(_probe_row("none", 500, 0, 0.50), data=policy, final_loss=1.0),
+            dict(_probe_row("actions@50", 0, 0, 0.10), data="random", final_loss=0.0),
+            dict(_probe_row("actions@50", 0, 0, 0.35), data=policy, final_loss=0.0)]
+    res = {"representation": {"rows": rows}, "learn_check": {"rows": {}, "runs": []}}
+    kept = report._repr_rows(res, "500")
+    assert sorted((r["variant"], r["data"]) for r in kept) == [("actions@50", "random"), ("none", "random")]
+    text = report.render_table(res, "representation", " updates=500")
+    assert "policy" not in text and "| none |" in text
+    assert {r["data"] for r in report._repr_rows(res, "500", data=policy)} == {policy}
+    natural = report.render_table(res, "representation_natural", f" updates=500 data={policy}")
+    assert "0.50 (0.50–0.50)" in natural and "0.10" not in natural

@@ -255,13 +255,16 @@ def table_random_baseline(res: Results) -> str:
     return "\n".join(lines)
 
 
-def _repr_rows(res: Results, updates: str) -> list[dict]:
-    """The benchmark's rows at the given update counts, with the model-free controls (updates 0) of their tasks."""
+def _repr_rows(res: Results, updates: str, data: str | None = "random") -> list[dict]:
+    """The benchmark's rows at the given update counts on one probe dataset (`random`, `policy:<run>`; None: every
+    one), with the model-free controls (updates 0) of their tasks on the same datasets."""
     wanted = {int(u) for u in _split(updates)}
     rows = [r for r in res["representation"]["rows"] if r.get("updates") in wanted
-            and not representation.is_ablation(r)]  # the ablations have their own table and figure
-    tasks = {r["task"] for r in rows}
-    return rows + [r for r in res["representation"]["rows"] if r.get("updates") == 0 and r["task"] in tasks]
+            and not representation.is_ablation(r)  # the ablations have their own table and figure
+            and data in (None, representation.data_of(r))]
+    pairs = {(r["task"], representation.data_of(r)) for r in rows}
+    return rows + [r for r in res["representation"]["rows"] if r.get("updates") == 0
+                   and (r["task"], representation.data_of(r)) in pairs]
 
 
 def _curve_rows(res: Results, task: str, background: str) -> list[dict]:
@@ -297,7 +300,7 @@ def table_representation_ablation(res: Results, updates: str = "2000") -> str:
 
 def table_representation_coverage(res: Results, updates: str = "500") -> str:
     """The probe data's spread: the test targets' per-dimension std per task and background."""
-    return representation.coverage([r for r in _repr_rows(res, updates) if r.get("updates")])
+    return representation.coverage([r for r in _repr_rows(res, updates, data=None) if r.get("updates")])
 
 
 def table_representation_natural(res: Results, updates: str = "2000", task: str = "cartpole_swingup",
