@@ -5,8 +5,6 @@ probes read, every objective × behaviour through Hydra, and one real run: train
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -20,7 +18,7 @@ from btrl.objectives.base import NoObjective
 from btrl.world_model.categorical import (CategoricalRSSM, CategoricalState, straight_through_sample,
                                           unimix_logits)
 from btrl.world_model.dreamer_v3 import DreamerV3WorldModel
-from cli import ROOT, cli_env, train
+from cli import python, train
 from hydra_update import synthetic_batch, update_once
 
 L, C, D = 4, 4, 16  # latents, classes, deter: model=dreamer_v3_tiny's sizes
@@ -390,9 +388,7 @@ def test_a_v3_run_resumes_where_it_stopped(v3_run):
 @pytest.mark.slow
 def test_btrl_probe_scores_the_state_of_a_v3_run(v3_run):
     run_dir, _ = v3_run
-    proc = subprocess.run([sys.executable, "-m", "btrl.probe", str(run_dir), "--episodes", "2", "--policies",
-                           "random", "--horizons", "1"], cwd=ROOT, env=cli_env(), capture_output=True, text=True,
-                          timeout=300)
+    proc = python("-m", "btrl.probe", run_dir, "--episodes", "2", "--policies", "random", "--horizons", "1")
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads((run_dir / "probe.json").read_text())
     assert report["env_step"] == 300 and report["task"] == "cheetah_run"

@@ -4,21 +4,19 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from cli import ROOT, cli_env, read_metrics, train
+from cli import python, read_metrics, train
 
 pytestmark = pytest.mark.slow
 
 
 def btrl_eval(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-m", "btrl.evaluate", *args], cwd=ROOT, env=cli_env(),
-                          capture_output=True, text=True, timeout=300)
+    proc = python("-m", "btrl.evaluate", *args)
     if check and proc.returncode != 0:
         raise AssertionError(f"btrl-eval failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr[-3000:]}")
     return proc

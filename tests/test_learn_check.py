@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cli import cli_env, read_metrics
+from cli import cli_env, python, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -99,11 +99,11 @@ def test_dry_run_merges_a_row_into_the_results_and_reproduces_it(tmp_path):
     schema, each run's last checkpoint on fresh episodes, the row merged into a results folder, rescored without
     training, and `--reproduce` filling the row's settings in."""
     out, results = tmp_path / "lc", tmp_path / "results"
-    command = [sys.executable, str(ROOT / "benchmarks" / "learn_check.py"), "--experiment", "smoke", "--steps",
+    command = [str(ROOT / "benchmarks" / "learn_check.py"), "--experiment", "smoke", "--steps",
                "400", "--objectives", "dreamer", "--behaviors", "dreamer_v1", "dreamer_v3", "--background",
                "none", "--parallel", "--jobs", "2", "--random-episodes", "2", "--results", str(results),
                "--out", str(out), "--fresh-episodes", "2", "--row", "smoke_row", "--extra", "env.cache_mb=32"]
-    proc = subprocess.run(command, capture_output=True, text=True, env=cli_env(), cwd=ROOT, timeout=600)
+    proc = python(*command, timeout=600)
     assert proc.returncode in (0, 1), proc.stdout[-3000:] + proc.stderr[-3000:]  # 1: below the goal
     assert "IQM" in proc.stdout and "plateau" in proc.stdout and "2 fresh episodes at" in proc.stdout
     assert "2 run(s), up to 2 at once" in proc.stdout
@@ -121,8 +121,7 @@ def test_dry_run_merges_a_row_into_the_results_and_reproduces_it(tmp_path):
     assert (out / "learn_check.png").stat().st_size and (out / "learn_check_finals.png").stat().st_size
     assert json.loads((results / "random_baseline.json").read_text())  # the baseline cached beside them
     # --no-train scores the same runs again; merging twice replaces rather than duplicates.
-    again = subprocess.run(command + ["--no-train"], capture_output=True, text=True, env=cli_env(), cwd=ROOT,
-                           timeout=300)
+    again = python(*command, "--no-train")
     assert again.returncode == proc.returncode, again.stderr[-3000:]
     def timeless(runs):  # --no-train reads a run's minutes from its metrics, not the subprocess's wall clock
         return [{k: v for k, v in r.items() if k != "train_minutes"} for r in runs]

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from cli import ROOT, cli_env, read_metrics, train
+from cli import ROOT, python, read_metrics, train
 from btrl.envs.backgrounds import list_videos
 
 pytestmark = pytest.mark.slow
@@ -86,8 +86,7 @@ def cartpole_run(tmp_path_factory):
 
 def test_btrl_probe_on_a_smoke_run_writes_every_target(cartpole_run, tmp_path):
     run_dir = cartpole_run
-    proc = subprocess.run([sys.executable, "-m", "btrl.probe", str(run_dir), "--episodes", "4"], cwd=ROOT,
-                          env=cli_env(), capture_output=True, text=True, timeout=300)
+    proc = python("-m", "btrl.probe", run_dir, "--episodes", "4")
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads((run_dir / "probe.json").read_text())
     assert report["env_step"] == 400 and report["task"] == "cartpole_swingup"
@@ -106,14 +105,12 @@ def test_btrl_probe_on_a_smoke_run_writes_every_target(cartpole_run, tmp_path):
         assert set(results["state_seen"]["r2_by_group"]) <= set(list_videos("builtin", "train"))
         assert all(np.isfinite(r["r2_mean"]) for r in results.values())
     assert "state@15" in proc.stdout and "background" in proc.stdout
-    bad = subprocess.run([sys.executable, "-m", "btrl.probe", str(tmp_path / "missing")], cwd=ROOT, env=cli_env(),
-                         capture_output=True, text=True, timeout=60)
+    bad = python("-m", "btrl.probe", tmp_path / "missing", timeout=60)
     assert bad.returncode == 2 and "btrl-probe: error:" in bad.stderr
 
 
 def btrl_probe(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "btrl.probe", *args], cwd=ROOT, env=cli_env(), capture_output=True,
-                          text=True, timeout=300)
+    return python("-m", "btrl.probe", *args)
 
 
 def test_btrl_probe_help_explains_every_argument_with_its_default():
@@ -174,10 +171,9 @@ def test_probe_callback_logs_r2_next_to_the_returns(tmp_path):
 
 def test_bench_repr_quick_runs_end_to_end(tmp_path):
     out, figure = tmp_path / "repr.json", tmp_path / "repr.png"
-    proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
-                           "--variants", "dreamer", "cvrl", "--cache", str(tmp_path / "data"), "--out", str(out),
-                           "--figure", str(figure), "--jobs", "0", "--controls", "3"],
-                          cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=400)
+    proc = python("benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup", "--variants", "dreamer",
+                  "cvrl", "--cache", tmp_path / "data", "--out", out, "--figure", figure, "--jobs", "0",
+                  "--controls", "3", timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(out.read_text())
     keys = {(r["variant"], r["background"], r["target"]) for r in report["rows"]}
@@ -201,10 +197,9 @@ def test_bench_repr_quick_runs_end_to_end(tmp_path):
     # pool path, one spawned worker per job; the first call ran its jobs in this process).
     report["rows"].append({**report["rows"][0], "variant": "kept", "r2_mean": 0.5})
     out.write_text(json.dumps(report))
-    proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
-                           "--variants", "dreamer", "--cache", str(tmp_path / "data"), "--out", str(out),
-                           "--figure", str(figure), "--jobs", "1", "--backgrounds", "none", "--controls"],
-                          cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=400)
+    proc = python("benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup", "--variants", "dreamer",
+                  "--cache", tmp_path / "data", "--out", out, "--figure", figure, "--jobs", "1", "--backgrounds",
+                  "none", "--controls", timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     merged = json.loads(out.read_text())
     assert len(merged["rows"]) == len(report["rows"]) and len(merged["meta"]["runs"]) == 2

@@ -108,8 +108,7 @@ def test_sigterm_stops_with_a_final_checkpoint_and_the_printed_command_continues
     # The stop message's command, run as printed (btrl-train is this interpreter's btrl.train), finishes the run.
     command = shlex.split(re.search(r"continue with: (btrl-train [^)]*)\)", out)[1])
     assert command[1:] == [f"resume={run_dir}"]
-    subprocess.run([sys.executable, "-m", "btrl.train", *command[1:]], cwd=ROOT, env=cli_env(), check=True,
-                   capture_output=True, timeout=300)
+    train(*command[1:])
     assert counters(run_dir)["env_step"] == 600 and counters(run_dir)["update_step"] == 12
 
 

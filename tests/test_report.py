@@ -6,20 +6,18 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from btrl.analysis import report, results
-from cli import cli_env
+from cli import python
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_report(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "btrl.analysis.report", *args], cwd=ROOT, env=cli_env(),
-                          capture_output=True, text=True, timeout=900)
+    return python("-m", "btrl.analysis.report", *args, timeout=900)
 
 
 def test_every_table_in_the_pages_matches_the_results():
@@ -64,8 +62,7 @@ def test_a_table_is_rewritten_from_the_data_and_a_stale_one_is_named(tmp_path):
     results.save("learn_check", data, root / "results")
     assert report.check(root, report.Results(root / "results")) == [
         "README.md: table learn_check rows=v3_best_clean policy=sample"]
-    proc = subprocess.run([sys.executable, "-m", "btrl.analysis.report", "--check", "--root", str(root)],
-                          env=cli_env(), capture_output=True, text=True, timeout=300)
+    proc = python("-m", "btrl.analysis.report", "--check", "--root", root)
     assert proc.returncode == 1 and "differs from the data: README.md: table learn_check" in proc.stdout
 
 

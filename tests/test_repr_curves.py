@@ -4,25 +4,22 @@ btrl.analysis.representation's curve figure and control-relative table, at --qui
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from cli import ROOT, cli_env, train
+from cli import python, train
 from btrl.analysis.representation import curves, plot_curves, summarize, table
 from btrl.envs import list_videos, make_env
 
 
 def bench_repr(tmp_path: Path, *args: str, out: str = "repr.json") -> dict:
     """`bench_repr.py --quick` on cartpole with natural backgrounds, caches and outputs in tmp_path; its results."""
-    proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
-                           "--backgrounds", "builtin", "--cache", str(tmp_path / "data"), "--out",
-                           str(tmp_path / out), "--figure", str(tmp_path / "repr.png"), "--jobs", "0", *args],
-                          cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=600)
+    proc = python("benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup", "--backgrounds", "builtin",
+                  "--cache", tmp_path / "data", "--out", tmp_path / out, "--figure", tmp_path / "repr.png",
+                  "--jobs", "0", *args, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return {"rows": json.loads((tmp_path / out).read_text())["rows"], "stdout": proc.stdout}
 
@@ -108,10 +105,9 @@ def test_the_table_keeps_datasets_apart_and_reads_each_against_the_best_action_c
 
 # ---------------------------------------------------------------------------------------------- the benchmark
 def test_action_controls_are_on_by_default_for_every_task(tmp_path):
-    proc = subprocess.run([sys.executable, "benchmarks/bench_repr.py", "--quick", "--report-only", "--tasks",
-                           "cartpole_swingup", "cheetah_run", "--variants", "none", "--cache", str(tmp_path / "data"),
-                           "--out", str(tmp_path / "repr.json"), "--figure", str(tmp_path / "repr.png"), "--jobs", "0"],
-                          cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=600)
+    proc = python("benchmarks/bench_repr.py", "--quick", "--report-only", "--tasks", "cartpole_swingup",
+                  "cheetah_run", "--variants", "none", "--cache", tmp_path / "data", "--out", tmp_path / "repr.json",
+                  "--figure", tmp_path / "repr.png", "--jobs", "0", timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = json.loads((tmp_path / "repr.json").read_text())["rows"]
     assert {(r["variant"], r["task"], r["background"], r["target"], r["data"]) for r in rows} == {

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 
 import pytest
 
 from btrl.config_checks import check_overrides, validate
 from btrl.errors import ConfigError
-from cli import ROOT, cli_env, train
+from cli import ROOT, python, train
 
 
 def one_error_line(proc: subprocess.CompletedProcess) -> str:
@@ -98,8 +97,7 @@ def test_the_run_log_has_no_eta_before_the_first_update(tmp_path):
 
 # ------------------------------------------------------------------------------------------ --help
 def test_help_opens_with_what_btrl_train_does():
-    proc = subprocess.run([sys.executable, "-m", "btrl.train", "--help"], cwd=ROOT, env=cli_env(),
-                          capture_output=True, text=True, timeout=120)
+    proc = python("-m", "btrl.train", "--help", timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     first = proc.stdout.lstrip().splitlines()[0]
     assert first.startswith("btrl-train: train a Dreamer-style agent"), first
