@@ -13,10 +13,12 @@ import os
 from IPython.display import display
 
 from btrl.analysis import {imports}
+from btrl.analysis.stats import N_BOOT
 
 # Relative paths are also tried from the project root (this kernel starts in notebooks/).
 results = find_results(os.environ.get("BTRL_RESULTS"))  # default: newest sweep under multirun/
 figures = figures_dir(os.environ.get("BTRL_FIGURES"))  # default: figures/ at the project root
+n_boot = int(os.environ.get("BTRL_N_BOOT", N_BOOT))  # bootstrap samples per band and interval
 df = load_runs(results)
 print(f"{{results}}: {{df['run'].nunique()}} runs; figures go to {{figures}}")
 runs_table(df)'''
@@ -29,25 +31,26 @@ RETURNS = [
         "interquartile mean of final returns normalised by 1000, with stratified-bootstrap CIs, and the "
         "probability of improvement P(X > Y) between objectives (Agarwal et al., 2021, through rliable).\n\n"
         "Set `BTRL_RESULTS` to a results folder (default: the newest sweep under `multirun/`) and "
-        "`BTRL_FIGURES` to where the PNGs go (default: `figures/`)."),
+        "`BTRL_FIGURES` to where the PNGs go (default: `figures/`); `BTRL_N_BOOT` sets the bootstrap samples "
+        "(default 2000; fewer for a quick look)."),
     new_code_cell(SETUP.format(imports="aggregate, figures_dir, find_results, improvement_probabilities, "
                                        "load_runs, plot_aggregate, plot_improvement, plot_returns, runs_table")),
     new_markdown_cell("## Figure 5.1: evaluation return vs environment steps"),
-    new_code_cell('fig = plot_returns(df, reference=True)\n'
+    new_code_cell('fig = plot_returns(df, reference=True, n_boot=n_boot)\n'
                   'fig.savefig(figures / "returns.png", dpi=120, bbox_inches="tight")\n'
                   'display(fig)'),
     new_markdown_cell("## Aggregate: normalised final return across tasks and seeds"),
-    new_code_cell('fig = plot_aggregate(df)\n'
+    new_code_cell('fig = plot_aggregate(df, n_boot=n_boot)\n'
                   'fig.savefig(figures / "aggregate.png", dpi=120, bbox_inches="tight")\n'
                   'display(fig)\n'
-                  'aggregate(df, metrics=("iqm", "mean", "median"))'),
+                  'aggregate(df, metrics=("iqm", "mean", "median"), n_boot=n_boot)'),
     new_markdown_cell("## Probability of improvement\n\n"
                       "P(X > Y): the probability that a run of X ends with a higher eval return than a run of Y on "
                       "the same task, averaged over tasks; 0.5 is no difference. The interval is a stratified "
                       "bootstrap over runs."),
-    new_code_cell('table = improvement_probabilities(df)\n'
+    new_code_cell('table = improvement_probabilities(df, n_boot=n_boot)\n'
                   'if len(table):\n'
-                  '    fig = plot_improvement(df)\n'
+                  '    fig = plot_improvement(df, n_boot=n_boot)\n'
                   '    fig.savefig(figures / "probability_of_improvement.png", dpi=120, bbox_inches="tight")\n'
                   '    display(fig)\n'
                   'else:\n'
@@ -63,15 +66,16 @@ ABLATIONS = [
         "their most common value; mean over seeds with 95% bootstrap bands, and the IQM / mean of "
         "normalised final returns per value.\n\n"
         "Set `BTRL_RESULTS` to a results folder (default: the newest sweep under `multirun/`) and "
-        "`BTRL_FIGURES` to where the PNGs go (default: `figures/`)."),
+        "`BTRL_FIGURES` to where the PNGs go (default: `figures/`); `BTRL_N_BOOT` sets the bootstrap samples "
+        "(default 2000; fewer for a quick look)."),
     new_code_cell(SETUP.format(imports="ablation_filename, ablation_keys, ablation_runs, aggregate, figures_dir, "
                                        "find_results, load_runs, plot_ablation, runs_table")),
     new_code_cell('keys = ablation_keys(df)\nprint("ablation keys:", ", ".join(keys) or "none in this data")'),
     new_code_cell('for key in keys:\n'
-                  '    fig = plot_ablation(df, key)\n'
+                  '    fig = plot_ablation(df, key, n_boot=n_boot)\n'
                   '    fig.savefig(figures / ablation_filename(key), dpi=120, bbox_inches="tight")\n'
                   '    display(fig)\n'
-                  '    display(aggregate(ablation_runs(df, key), by=[key], metrics=("iqm", "mean")))'),
+                  '    display(aggregate(ablation_runs(df, key), by=[key], metrics=("iqm", "mean"), n_boot=n_boot))'),
 ]
 
 

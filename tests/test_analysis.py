@@ -406,7 +406,7 @@ def test_plots_and_save_all(tmp_path):
     with pytest.raises(ConfigError, match="no override"):
         plot_ablation(df, "objective.nope")
 
-    paths = save_all(df, tmp_path / "figs")
+    paths = save_all(df, tmp_path / "figs", n_boot=200)
     assert sorted(p.name for p in paths) == ["ablation_objective_lambd.png", "aggregate.png",
                                              "probability_of_improvement.png", "returns.png", "train_returns.png"]
     assert all(_is_png(p) for p in paths)
@@ -525,7 +525,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 def test_cli_on_fake_multirun(tmp_path):
     root = make_fake_multirun(tmp_path / "sweep", jobs=[{"objective": o, "seed": s}
                                                         for o in ("cvrl", "btrl") for s in (0, 1)])
-    result = _cli(str(root), "--out", str(tmp_path / "out"), "--reference")
+    result = _cli(str(root), "--out", str(tmp_path / "out"), "--reference", "--n-boot", "200")
     assert result.returncode == 0, result.stderr
     printed = [Path(line) for line in result.stdout.splitlines()]
     assert {p.name for p in printed} == {"returns.png", "aggregate.png", "probability_of_improvement.png",
@@ -534,7 +534,7 @@ def test_cli_on_fake_multirun(tmp_path):
 
     # Without --out: <input>/figures, not the repository's figures/. A run without evaluations is named.
     write_run(root / "9", seed=9, steps=[1000], eval_every=5)
-    result = _cli(str(root))
+    result = _cli(str(root), "--n-boot", "200")
     assert result.returncode == 0, result.stderr
     assert {Path(line).parent for line in result.stdout.splitlines()} == {root / "figures"}
     assert f"btrl-plot: note: 1 run(s) have no evaluation yet and are not in the eval figures: {root / '9'}" in (
@@ -545,6 +545,8 @@ def test_cli_on_fake_multirun(tmp_path):
     assert result.returncode != 0
     assert result.stderr.strip().count("\n") == 0 and "no runs" in result.stderr
     assert not (tmp_path / "out2").exists()
+    refused = _cli(str(root), "--n-boot", "0")
+    assert refused.returncode == 2 and "--n-boot: must be at least 1, got 0" in refused.stderr
 
 
 def test_frames_have_stable_dtypes(tmp_path):

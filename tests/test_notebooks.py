@@ -18,9 +18,10 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
 def run_notebook(name: str, results: str | Path, figures: str | Path, timeout: int = 180):
-    """Execute notebooks/<name> with BTRL_RESULTS / BTRL_FIGURES set (kernel `python3`, cwd notebooks/)."""
+    """Execute notebooks/<name> with BTRL_RESULTS / BTRL_FIGURES set, 200 bootstrap samples (kernel `python3`,
+    cwd notebooks/)."""
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
-    env = {"BTRL_RESULTS": str(results), "BTRL_FIGURES": str(figures)}
+    env = {"BTRL_RESULTS": str(results), "BTRL_FIGURES": str(figures), "BTRL_N_BOOT": "200"}
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)  # the kernel process inherits them
     try:

@@ -1,4 +1,5 @@
-"""`btrl-plot PATH [PATH...] [--out DIR] [--reference]`: load runs, write every figure, print the PNG paths.
+"""`btrl-plot PATH [PATH...] [--out DIR] [--reference] [--n-boot N]`: load runs, write every figure, print
+the PNG paths.
 
 Figures go to `<first PATH>/figures` unless --out says otherwise; notes (runs without evaluations, panels
 without a published curve) are one line each on stderr.
@@ -14,6 +15,14 @@ from pathlib import Path
 
 from btrl.analysis.plots import save_all
 from btrl.analysis.runs import load_runs
+from btrl.analysis.stats import N_BOOT
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -24,6 +33,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default: <first PATH>/figures)")
     parser.add_argument("--reference", action="store_true", help="overlay published curves (dashed)")
     parser.add_argument("--dpi", type=int, default=120)
+    parser.add_argument("--n-boot", type=_positive_int, default=N_BOOT, metavar="N",
+                        help=f"bootstrap samples per band and interval (default {N_BOOT}; fewer for a quick look)")
     args = parser.parse_args(argv)
     first = Path(args.paths[0])
     out = Path(args.out) if args.out else (first.parent if first.is_file() else first) / "figures"
@@ -31,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with warnings.catch_warnings(record=True) as notes:
             warnings.simplefilter("always")
             df = load_runs(args.paths)
-            paths = save_all(df, out, reference=args.reference, dpi=args.dpi)
+            paths = save_all(df, out, reference=args.reference, dpi=args.dpi, n_boot=args.n_boot)
     except ValueError as e:  # ConfigError and other bad-input errors: one line, non-zero exit
         print(f"btrl-plot: error: {e}", file=sys.stderr)
         return 1

@@ -324,8 +324,10 @@ def ablation_filename(key: str) -> str:
     return "ablation_" + re.sub(r"[^A-Za-z0-9_-]+", "_", key).strip("_") + ".png"
 
 
-def save_all(df: pd.DataFrame, out_dir: str | Path, reference: bool = False, dpi: int = 120) -> list[Path]:
-    """Write every figure the data supports to `out_dir`; returns the PNG paths.
+def save_all(df: pd.DataFrame, out_dir: str | Path, reference: bool = False, dpi: int = 120,
+             n_boot: int = N_BOOT) -> list[Path]:
+    """Write every figure the data supports to `out_dir` (bands and intervals from `n_boot` bootstrap samples);
+    returns the PNG paths.
 
     returns.png and aggregate.png (eval returns), probability_of_improvement.png (two or more objectives on a
     task), ablation_<key>.png per override key with several values, train_returns.png (training episode
@@ -339,16 +341,16 @@ def save_all(df: pd.DataFrame, out_dir: str | Path, reference: bool = False, dpi
         if unevaluated:
             warnings.warn(f"{len(unevaluated)} run(s) have no evaluation yet and are not in the eval figures: "
                           + ", ".join(unevaluated), stacklevel=2)
-        figures.append(("returns.png", plot_returns(df, reference=reference)))
-        figures.append(("aggregate.png", plot_aggregate(df)))
+        figures.append(("returns.png", plot_returns(df, reference=reference, n_boot=n_boot)))
+        figures.append(("aggregate.png", plot_aggregate(df, n_boot=n_boot)))
         try:
-            figures.append(("probability_of_improvement.png", plot_improvement(df)))
+            figures.append(("probability_of_improvement.png", plot_improvement(df, n_boot=n_boot)))
         except ConfigError:
             pass  # one objective only: nothing to compare
         for key in ablation_keys(df):
-            figures.append((ablation_filename(key), plot_ablation(df, key)))
+            figures.append((ablation_filename(key), plot_ablation(df, key, n_boot=n_boot)))
     if "train/return" in tags:
-        figures.append(("train_returns.png", plot_returns(df, tag="train/return")))
+        figures.append(("train_returns.png", plot_returns(df, tag="train/return", n_boot=n_boot)))
     if not figures:
         raise ConfigError("nothing to plot: no 'eval/return' or 'train/return' metrics in these runs")
     out_dir = Path(out_dir)
