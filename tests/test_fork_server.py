@@ -71,3 +71,16 @@ def test_a_run_past_its_timeout_is_killed_and_the_server_serves_the_next(tmp_pat
     assert "started" in stopped.value.output
     (tmp_path / "quick.py").write_text("print('next')\n")
     assert cli.python(tmp_path / "quick.py", cwd=tmp_path).stdout == "next\n"
+
+
+def test_the_run_ends_as_an_interpreter_does_thread_hooks_then_threads_joined_then_atexit(tmp_path):
+    """threading's exit hooks run (concurrent.futures and joblib's loky shut their executors down there) and the
+    non-daemon threads are joined before the atexit functions, as at a real interpreter's exit."""
+    script = tmp_path / "ending.py"
+    script.write_text(
+        "import atexit, threading, time\n"
+        "atexit.register(lambda: print('atexit', flush=True))\n"
+        "threading._register_atexit(lambda: print('threading hook', flush=True))\n"
+        "threading.Thread(target=lambda: (time.sleep(0.5), print('thread done', flush=True))).start()\n")
+    forked, plain = _both(script, cwd=tmp_path, env=cli.cli_env())
+    assert forked.stdout == plain.stdout == "threading hook\nthread done\natexit\n"

@@ -29,6 +29,7 @@ def _child(request: dict) -> int:
     """Runs in the forked child: become `python <args>` in `cwd` with `env`, return its exit code."""
     import atexit
     import runpy
+    import threading
 
     os.chdir(request["cwd"])
     os.environ.clear()
@@ -61,6 +62,9 @@ def _child(request: dict) -> int:
 
         traceback.print_exc()
         code = 1
+    # What the interpreter does on its way out, in its order: join the non-daemon threads and run their exit
+    # hooks (concurrent.futures' and loky's executors shut down there), then the atexit functions, then flush.
+    threading._shutdown()
     atexit._run_exitfuncs()
     sys.stdout.flush()
     sys.stderr.flush()
