@@ -62,8 +62,8 @@ def _child(request: dict) -> int:
 
         traceback.print_exc()
         code = 1
-    # What the interpreter does on its way out, in its order: join the non-daemon threads and run their exit
-    # hooks (concurrent.futures' and loky's executors shut down there), then the atexit functions, then flush.
+    # What the interpreter does on its way out, in its order: threading's exit hooks (concurrent.futures' and
+    # loky's executors shut down there), the non-daemon threads joined, then the atexit functions, then flush.
     threading._shutdown()
     atexit._run_exitfuncs()
     sys.stdout.flush()
