@@ -80,9 +80,10 @@ class _ForkServer:
                     self._reply("returncode", 30)
                     raise subprocess.TimeoutExpired([sys.executable, *args], timeout, out.read_text(),
                                                     err.read_text())
+            except subprocess.TimeoutExpired:
+                raise
             except BaseException:  # a server left mid-request would answer the next one with this one's replies
-                if not isinstance(sys.exc_info()[1], subprocess.TimeoutExpired):
-                    self.proc.kill()
+                self.proc.kill()
                 raise
             return subprocess.CompletedProcess([sys.executable, *args], code, out.read_text(), err.read_text())
 

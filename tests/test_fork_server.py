@@ -3,6 +3,7 @@ same output, exit code, working directory, environment, argv and sys.path[0]; a 
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -36,7 +37,7 @@ def test_a_forked_script_sees_what_a_subprocess_sees(tmp_path):
     forked, plain = _both(script, "3", "--flag", cwd=tmp_path, env=env)
     assert forked.returncode == plain.returncode == 3
     assert forked.stderr == plain.stderr == "to stderr\n"
-    out, ref = (__import__("json").loads(p.stdout) for p in (forked, plain))
+    out, ref = (json.loads(p.stdout) for p in (forked, plain))
     assert out.pop("has_torch") and not ref.pop("has_torch")  # the only difference: imports already done
     assert out == ref == {"cwd": str(tmp_path), "argv": ["3", "--flag"], "path0": str(tmp_path),
                           "name": "__main__", "var": "x y"}
