@@ -11,16 +11,20 @@ from pathlib import Path
 import pytest
 from test_analysis import ablation_jobs, make_fake_multirun
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
-
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+
+
+def _nbformat():
+    """nbformat, imported when a test first needs it: its jsonschema import builds an RFC 3987 grammar (~4 s), and
+    every pytest worker collects this module (test_multirun imports it too)."""
+    return pytest.importorskip("nbformat")
 
 
 def run_notebook(name: str, results: str | Path, figures: str | Path, timeout: int = 180):
     """Execute notebooks/<name> with BTRL_RESULTS / BTRL_FIGURES set, 200 bootstrap samples (kernel `python3`,
     cwd notebooks/)."""
-    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    nbclient = pytest.importorskip("nbclient")
+    nb = _nbformat().read(NOTEBOOKS / name, as_version=4)
     env = {"BTRL_RESULTS": str(results), "BTRL_FIGURES": str(figures), "BTRL_N_BOOT": "200"}
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)  # the kernel process inherits them
@@ -56,6 +60,7 @@ def _has_image_output(nb) -> bool:
 
 def test_notebooks_are_stored_without_outputs():
     for name in ("plot_returns.ipynb", "ablations.ipynb"):
+        nbformat = _nbformat()
         nb = nbformat.read(NOTEBOOKS / name, as_version=4)
         nbformat.validate(nb)
         assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), name
