@@ -19,6 +19,7 @@ Exit status 1 if any seed misses the goal.
       --seeds 0 1 2 --background none --parallel --out runs/lc_v3_clean      # 6 runs, one per core
   python benchmarks/learn_check.py --random-only --random-episodes 100      # score and cache the baseline only
   python benchmarks/learn_check.py --no-train --out runs/lc_v3_clean ...    # score and plot existing runs
+  python benchmarks/learn_check.py --resume --out runs/lc_v3_clean ...      # after a stop: go on where runs were
   python benchmarks/learn_check.py --experiment smoke --steps 400           # seconds: does the script work
   python benchmarks/learn_check.py --reproduce v3_pink_kl_clean --parallel  # a past row of results/learn_check.json
   python benchmarks/learn_check.py --experiment cpu_best --objectives dreamer --behaviors dreamer_v3 \\
@@ -77,11 +78,13 @@ class Run:
     def group(self) -> tuple[str, str, str]:
         return self.objective, self.behavior, self.background
 
-    def command(self, args: argparse.Namespace) -> list[str]:
+    def command(self, args: argparse.Namespace, resume: bool = False) -> list[str]:
+        """The btrl-train command; resume: continue from the run directory's checkpoint."""
         command = [sys.executable, "-m", "btrl.train", f"experiment={args.experiment}",
                    f"objective={self.objective}", f"behavior={self.behavior}", f"task={TASK}",
                    f"background={self.background}", f"seed={self.seed}", f"hydra.run.dir={self.dir}"]
-        return command + ([f"trainer.steps={args.steps}"] if args.steps else []) + list(args.extra)
+        command += ([f"trainer.steps={args.steps}"] if args.steps else []) + list(args.extra)
+        return command + ([f"resume={self.dir}"] if resume else [])
 
 
 def plan(args: argparse.Namespace, out: Path) -> list[Run]:
@@ -91,6 +94,21 @@ def plan(args: argparse.Namespace, out: Path) -> list[Run]:
 
 
 # ------------------------------------------------------------------------------------------- training
+def run_status(run_dir: Path) -> str:
+    """'finished' (its checkpoint is at the run's own trainer.steps), 'started' (a checkpoint short of them) or
+    'new' (no readable checkpoint, or no run at all)."""
+    from omegaconf import OmegaConf
+
+    from btrl.callbacks import load_checkpoint
+
+    config = run_dir / ".hydra" / "config.yaml"
+    checkpoint = load_checkpoint(run_dir) if config.exists() else None
+    if checkpoint is None:
+        return "new"
+    steps = int(OmegaConf.load(config).trainer.steps)
+    return "finished" if checkpoint["counters"]["env_step"] >= steps else "started"
+
+
 def run_env(args: argparse.Namespace, environ: Mapping[str, str], jobs: int) -> dict[str, str]:
     """The environment of each run: this checkout's `src` first on PYTHONPATH, MUJOCO_GL, and with --parallel
     the torch threads per run.
@@ -110,6 +128,9 @@ def train(runs: list[Run], args: argparse.Namespace) -> dict[Path, float]:
     """Fresh runs through `python -m btrl.train` (old run directories are removed); seconds per run.
 
     One after another with every core, or with --parallel up to `args.jobs` at once, `run_threads` threads each.
+    With --resume a run that has a checkpoint continues from it and a finished one is kept as it is (a
+    learn check outlasts a session: 6 runs of `cpu_best` are about 5 h on 2 cores); their seconds are then what
+    their metrics span, the earlier part included.
     """
     jobs = max(1, min(args.jobs, len(runs))) if args.parallel else 1
     env = run_env(args, os.environ, jobs)
@@ -119,27 +140,33 @@ def train(runs: list[Run], args: argparse.Namespace) -> dict[Path, float]:
     while queue or running:
         while queue and len(running) < jobs:
             run = queue.pop(0)
-            if run.dir.exists():
+            status = run_status(run.dir) if args.resume else "new"
+            if status == "finished":
+                print(f"kept: {run.name}, finished before", flush=True)
+                seconds[run.dir] = run_seconds(run.dir)
+                continue
+            if status == "new" and run.dir.exists():
                 shutil.rmtree(run.dir)  # a leftover replay or checkpoint would turn this into a resume
-            command = run.command(args)
+            command = run.command(args, resume=status == "started")
             print("$", " ".join(command), flush=True)
-            log = open(run.out / f"{run.name}.log", "w") if args.parallel else None  # noqa: SIM115
+            mode = "a" if status == "started" else "w"  # a resumed run's log goes on after its first part
+            log = open(run.out / f"{run.name}.log", mode) if args.parallel else None  # noqa: SIM115
             proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT if log else None)
-            running[run] = (proc, time.perf_counter(), log)
+            running[run] = (proc, time.perf_counter(), log, status)
         time.sleep(1.0 if args.parallel else 0.0)
-        for run, (proc, start, log) in list(running.items()):
+        for run, (proc, start, log, status) in list(running.items()):
             if (code := proc.wait() if not args.parallel else proc.poll()) is None:
                 continue
             del running[run]
             if log:
                 log.close()
             if code != 0:
-                for other, _, _ in running.values():
+                for other, *_ in running.values():
                     other.terminate()
                 where = f"; see {run.out / (run.name + '.log')}" if log else ""
                 raise SystemExit(f"learn_check: the {run.name} run failed (exit {code}){where}")
-            seconds[run.dir] = time.perf_counter() - start
-            print(f"done: {run.name} in {seconds[run.dir] / 60:.1f} min", flush=True)
+            seconds[run.dir] = run_seconds(run.dir) if status == "started" else time.perf_counter() - start
+            print(f"done: {run.name} in {(time.perf_counter() - start) / 60:.1f} min", flush=True)
     return seconds
 
 
@@ -377,6 +404,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--rescore-random", action="store_true", help="score the random policy again")
     parser.add_argument("--random-only", action="store_true", help="only score (and cache) the random baseline")
     parser.add_argument("--no-train", action="store_true", help="only score and plot existing runs in --out")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the runs in --out that have a checkpoint, keep the finished ones, start "
+                             "the rest")
     args = parser.parse_args(argv)
     if args.reproduce:
         reproduce(args)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from cli import cli_env, python, read_metrics
 
@@ -118,6 +119,9 @@ def test_dry_run_merges_a_row_into_the_results_and_reproduces_it(tmp_path):
         assert run["evals"] == [round(m["eval/return"], 2) for m in logged]
     fresh = json.loads((results / "checkpoint_evals.json").read_text())["rows"]
     assert [(r["seed"], r["episodes"], r["eval_seed"], len(r["returns"])) for r in fresh] == [(0, 2, 20000, 2)] * 2
+    # what --resume would do with them: keep both (their last checkpoints are at the runs' own 400 steps)
+    assert [learn_check.run_status(out / f"dreamer_{b}_none_s0") for b in ("dreamer_v1", "dreamer_v3")] == [
+        "finished", "finished"]
     assert (out / "learn_check.png").stat().st_size and (out / "learn_check_finals.png").stat().st_size
     assert json.loads((results / "random_baseline.json").read_text())  # the baseline cached beside them
     # --no-train scores the same runs again; merging twice replaces rather than duplicates.
@@ -134,6 +138,48 @@ def test_dry_run_merges_a_row_into_the_results_and_reproduces_it(tmp_path):
         "smoke", ["env.cache_mb=32"], ["dreamer"], ["dreamer_v1", "dreamer_v3"], ["none"], [0])
     with pytest.raises(SystemExit, match="no row 'nope'"):
         learn_check.parse_args(["--reproduce", "nope", "--results", str(results)])
+
+
+def _fake_run(run_dir: Path, steps: int, checkpoint_at: int | None, minutes: float) -> None:
+    """A run directory as btrl-train leaves it: its config, metrics and (at env step checkpoint_at) a checkpoint."""
+    (run_dir / ".hydra").mkdir(parents=True)
+    (run_dir / ".hydra" / "config.yaml").write_text(f"trainer:\n  steps: {steps}\n")
+    (run_dir / "metrics.jsonl").write_text(json.dumps({"step": 0, "time": minutes * 60}) + "\n")
+    if checkpoint_at is not None:
+        (run_dir / "checkpoints").mkdir()
+        torch.save({"agent": {}, "optimizers": {}, "counters": {"env_step": checkpoint_at}, "rng": {}},
+                   run_dir / "checkpoints" / "latest.pt")
+
+
+def test_resume_continues_started_runs_keeps_finished_ones_and_starts_the_rest(tmp_path, monkeypatch):
+    args = learn_check.parse_args(["--objectives", "btrl", "none", "cvrl", "--out", str(tmp_path), "--resume",
+                                   "--steps", "400"])
+    finished, started, broken = learn_check.plan(args, tmp_path)
+    _fake_run(finished.dir, 400, 400, minutes=20.0)
+    _fake_run(started.dir, 400, 200, minutes=9.0)
+    _fake_run(broken.dir, 400, None, minutes=1.0)  # stopped before its first checkpoint
+    assert [learn_check.run_status(r.dir) for r in (finished, started, broken)] == ["finished", "started", "new"]
+    assert learn_check.run_status(tmp_path / "no_run") == "new"
+
+    launched = []
+
+    class FakeProcess:  # a btrl-train run that ends at once, having logged 30 minutes in all
+        def __init__(self, command, **kwargs):
+            launched.append(command)
+            run_dir = Path(next(c for c in command if c.startswith("hydra.run.dir=")).split("=", 1)[1])
+            if run_dir.exists() and (run_dir / "metrics.jsonl").exists():
+                (run_dir / "metrics.jsonl").write_text(json.dumps({"step": 400, "time": 1800.0}) + "\n")
+
+        def wait(self):
+            return 0
+
+    monkeypatch.setattr(learn_check.subprocess, "Popen", FakeProcess)
+    seconds = learn_check.train([finished, started, broken], args)
+    assert [c[-1] for c in launched] == [f"resume={started.dir}", "trainer.steps=400"]  # the finished one kept
+    assert (finished.dir / "checkpoints" / "latest.pt").exists() and not broken.dir.exists()  # the broken one anew
+    assert seconds[finished.dir] == 1200.0 and seconds[started.dir] == 1800.0  # both parts of the resumed one
+    assert "resume=" not in " ".join(started.command(args)) and started.command(args, resume=True)[:-1] == \
+        started.command(args)
 
 
 def test_threads_per_run_keep_the_callers_setting(monkeypatch):
