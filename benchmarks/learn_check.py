@@ -97,16 +97,13 @@ def plan(args: argparse.Namespace, out: Path) -> list[Run]:
 def run_status(run_dir: Path) -> str:
     """'finished' (its checkpoint is at the run's own trainer.steps), 'started' (a checkpoint short of them) or
     'new' (no readable checkpoint, or no run at all)."""
-    from omegaconf import OmegaConf
-
     from btrl.callbacks import load_checkpoint
+    from btrl.restore import run_config
 
-    config = run_dir / ".hydra" / "config.yaml"
-    checkpoint = load_checkpoint(run_dir) if config.exists() else None
+    checkpoint = load_checkpoint(run_dir) if (run_dir / ".hydra" / "config.yaml").exists() else None
     if checkpoint is None:
         return "new"
-    steps = int(OmegaConf.load(config).trainer.steps)
-    return "finished" if checkpoint["counters"]["env_step"] >= steps else "started"
+    return "finished" if checkpoint["counters"]["env_step"] >= run_config(run_dir).trainer.steps else "started"
 
 
 def run_env(args: argparse.Namespace, environ: Mapping[str, str], jobs: int) -> dict[str, str]:
