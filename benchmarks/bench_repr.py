@@ -48,7 +48,9 @@ run is probed on every dataset. A policy dataset's cache folder names the run an
 cached datasets; the printed table reads every state R² against the best of them (`--controls` alone: none).
 `--reward-scales 1 100` runs every variant at each reward-loss scale (`<label>_r100`: model.reward_scale=100).
 `--ablations` adds the report's three BTRL ablations (ABLATIONS: BT weight, λ, projection size, one key changed at a
-time) and, after the run, their figure <figure>_ablation_<updates>.png with the report's findings marked.
+time) and, after the run, their figure <figure>_ablation_<updates>.png with the report's findings marked; a
+reward scale or a policy dataset is the setting a row of panels is measured in, with `none` of that setting as
+its floor.
 """
 
 from __future__ import annotations

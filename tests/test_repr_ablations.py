@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from btrl.analysis import report
-from btrl.analysis.representation import (REPORT_ABLATIONS, ablation_points, ablation_table, ablation_value,
-                                          is_ablation, plot_ablations)
+from btrl.analysis.representation import (REPORT_ABLATIONS, ablation_floor, ablation_points, ablation_scale,
+                                          ablation_table, ablation_value, is_ablation, plot_ablations)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_repr  # noqa: E402
@@ -44,9 +44,9 @@ def test_the_report_optima_are_btrl_defaults_and_every_ablation_variant_composes
 
 
 def _row(variant: str, overrides: list[str], seed: int, r2: float, updates: int = 2000,
-         task: str = "cheetah_run", background: str = "builtin") -> dict:
+         task: str = "cheetah_run", background: str = "builtin", data: str = "random") -> dict:
     return {"variant": variant, "overrides": overrides, "task": task, "background": background, "seed": seed,
-            "target": "state", "updates": updates, "r2_mean": r2, "data": "random"}
+            "target": "state", "updates": updates, "r2_mean": r2, "data": data}
 
 
 def _ablation_rows() -> list[dict]:
@@ -65,6 +65,22 @@ def _ablation_rows() -> list[dict]:
     return rows + [_row("actions@15", [], 0, 0.69, updates=0)]
 
 
+def _scaled_rows() -> list[dict]:
+    """A cartpole ablation at reward x 100 on a policy's episodes: its own setting, floor and control."""
+    policy, r100 = "policy:run_a", "model.reward_scale=100"
+    rows = []
+    for seed in (0, 1):
+        rows += [_row("btrl_r100", ["objective=btrl", r100], seed, 0.5 + seed / 10, task="cartpole_swingup",
+                      data=policy),
+                 _row("btrl_w0.1_r100", ["objective=btrl", "objective.weight=0.1", r100], seed, 0.2,
+                      task="cartpole_swingup", data=policy),
+                 _row("none_r100", ["objective=none", r100], seed, 0.45, task="cartpole_swingup", data=policy),
+                 # the floor of another setting: scale 1, and scale 100 on the random dataset
+                 _row("none", ["objective=none"], seed, 0.05, task="cartpole_swingup", data=policy),
+                 _row("none_r100", ["objective=none", r100], seed, 0.01, task="cartpole_swingup")]
+    return rows + [_row("actions@50", [], 0, 0.35, updates=0, task="cartpole_swingup", data=policy)]
+
+
 def test_a_row_sits_on_an_axis_only_when_it_is_plain_btrl_with_at_most_that_key_changed():
     assert ablation_value(_row("btrl", ["objective=btrl"], 0, 0), "weight") == 0.001
     assert ablation_value(_row("btrl", ["objective=btrl"], 0, 0), "proj_dim") == 1000
@@ -77,24 +93,31 @@ def test_a_row_sits_on_an_axis_only_when_it_is_plain_btrl_with_at_most_that_key_
     explicit = _row("b", ["objective=btrl", "objective.weight=0.001"], 0, 0)
     assert [ablation_value(explicit, k) for k in REPORT_ABLATIONS] == [0.001, 0.01, 1000]
     assert not is_ablation(explicit) and is_ablation(weight)
+    # a reward scale is the setting, not a change of BTRL: plain BTRL at x100 is on every axis and no ablation row
+    scaled = _row("btrl_r100", ["objective=btrl", "model.reward_scale=100"], 0, 0)
+    assert ablation_value(scaled, "weight") == 0.001 and ablation_scale(scaled) == 100 and not is_ablation(scaled)
+    scaled_weight = _row("btrl_w0.1_r100", ["objective=btrl", "objective.weight=0.1", "model.reward_scale=100"], 0, 0)
+    assert ablation_value(scaled_weight, "weight") == 0.1 and is_ablation(scaled_weight)
+    assert ablation_scale(weight) == 1
 
 
 def test_ablation_points_table_and_figure_from_rows(tmp_path):
     rows = _ablation_rows()
     points = ablation_points(rows, 2000)
-    weight = points["cheetah_run", "builtin"]["weight"]
+    assert list(points) == [("cheetah_run", "builtin", 1.0, "random")]  # btrl_r100 alone makes no x100 axis
+    weight = points["cheetah_run", "builtin", 1.0, "random"]["weight"]
     assert [(v, round(m, 3), n) for v, m, _, _, n in weight] == [(0.001, 0.35, 2), (0.1, 0.55, 2), (1.0, -0.05, 2)]
     assert weight[0][2:4] == pytest.approx((0.3, 0.4))  # min-max over the seeds
-    assert [p[0] for p in points["cheetah_run", "builtin"]["lambd"]] == [0.01, 0.1]
-    assert "proj_dim" not in points["cheetah_run", "builtin"]  # the default row alone is no ablation
+    assert [p[0] for p in points["cheetah_run", "builtin", 1.0, "random"]["lambd"]] == [0.01, 0.1]
+    assert "proj_dim" not in points["cheetah_run", "builtin", 1.0, "random"]  # the default row alone is none
     assert ablation_points(rows, 500) == {}  # one point per axis at 500
     # the same run under a second label counts as its seed once
     twice = ablation_points(rows + [dict(rows[0], variant="btrl_again")], 2000)
-    assert twice["cheetah_run", "builtin"]["weight"][0][4] == 2
+    assert twice["cheetah_run", "builtin", 1.0, "random"]["weight"][0][4] == 2
     text = ablation_table(rows, 2000)
-    assert ("| weight | 0.001 | cheetah_run | builtin | 0.35 (0.30–0.40) | 2 | 0.25 "
+    assert ("| weight | 0.001 | cheetah_run | builtin | 1 | random | 0.35 (0.30–0.40) | 2 | 0.25 "
             "| best 0.001, collapse above 1 |") in text
-    assert "| lambd | 0.1 | cheetah_run | builtin | 0.25 (0.20–0.30) | 2 | 0.25 |  |" in text
+    assert "| lambd | 0.1 | cheetah_run | builtin | 1 | random | 0.25 (0.20–0.30) | 2 | 0.25 |  |" in text
     path = tmp_path / "ablation.png"
     plot_ablations(rows, path, 2000)
     assert path.stat().st_size > 20_000
@@ -108,6 +131,30 @@ def test_ablation_points_table_and_figure_from_rows(tmp_path):
     assert report.render_table(res, "representation_ablation", " updates=2000").strip() == text
     report.figure_maker("representation_ablation_2000.png", res)(tmp_path / "from_report.png")
     assert (tmp_path / "from_report.png").stat().st_size > 20_000
+
+
+def test_an_ablation_at_a_reward_scale_on_a_policy_dataset_has_its_own_setting_floor_and_panel(tmp_path):
+    rows = _ablation_rows() + _scaled_rows()
+    points = ablation_points(rows, 2000)
+    setting = ("cartpole_swingup", "builtin", 100.0, "policy:run_a")
+    assert list(points) == [("cartpole_swingup", "builtin", 100.0, "policy:run_a"),
+                            ("cheetah_run", "builtin", 1.0, "random")]
+    assert [(v, round(m, 3), n) for v, m, _, _, n in points[setting]["weight"]] == [(0.001, 0.55, 2), (0.1, 0.2, 2)]
+    # the floor is none at the same scale on the same dataset, not scale 1's (0.05) nor the random set's (0.01)
+    assert ablation_floor(rows, setting, 2000) == pytest.approx(0.45)
+    assert ablation_floor(rows, ("cartpole_swingup", "builtin", 100.0, "random"), 2000) == pytest.approx(0.01)
+    assert ablation_floor(rows, ("cartpole_swingup", "builtin", 10.0, "random"), 2000) is None
+    text = ablation_table(rows, 2000)
+    assert ("| weight | 0.1 | cartpole_swingup | builtin | 100 | policy:run_a | 0.20 (0.20–0.20) | 2 | 0.45 |  |"
+            in text)
+    # the ablation rows stay out of the main tables; plain btrl_r100 stays in
+    res = {"representation": {"rows": rows}, "learn_check": {"rows": {}, "runs": []}}
+    shown = {r["variant"] for r in report._repr_rows(res, "2000", data="policy:run_a")}
+    assert "btrl_r100" in shown and "btrl_w0.1_r100" not in shown
+    path = tmp_path / "ablation.png"
+    plot_ablations(rows, path, 2000)  # two rows of panels
+    from PIL import Image
+    assert Image.open(path).size[1] > 1.8 * 3.4 * 90
 
 
 def test_model_overrides_are_in_the_rows_overrides_and_a_label_stored_with_others_is_refused(tmp_path):

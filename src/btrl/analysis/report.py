@@ -293,8 +293,9 @@ def table_representation(res: Results, updates: str = "500", variants: str = "",
 
 
 def table_representation_ablation(res: Results, updates: str = "2000") -> str:
-    """The report's BTRL ablations read on the latent: state R² per key x value x task x background at an update
-    count, `none` beside it, the report's finding on its best value."""
+    """The report's BTRL ablations read on the latent: state R² per key x value x task x background x reward scale
+    x probe dataset at an update count, `none` of the same setting beside it, the report's finding on its best
+    value."""
     return representation.ablation_table(res["representation"]["rows"], int(updates))
 
 

@@ -264,7 +264,8 @@ ABLATION_TITLES = {"weight": "BT loss weight", "lambd": "BT λ (off-diagonal wei
 def ablation_value(row: dict, key: str) -> float | None:
     """Where a row sits on ablation `key`'s axis: the value of `objective.<key>` of its `objective=btrl` run (the
     report's optimum when not overridden); None for a row that is not plain BTRL with at most that key changed
-    (another objective, another key, or any other override such as a reward scale or a prior target)."""
+    (another objective, another key, or any other override such as a prior target). A reward scale is the
+    setting the axis is measured in (`ablation_scale`), not a change of BTRL."""
     overrides = _ablation_overrides(row)
     if overrides is None:
         return None
@@ -274,10 +275,20 @@ def ablation_value(row: dict, key: str) -> float | None:
     return REPORT_ABLATIONS[key][0] if value is None else value
 
 
+def _override_dict(row: dict) -> dict[str, str]:
+    return dict(o.split("=", 1) for o in row.get("overrides", []) if "=" in o)
+
+
+def ablation_scale(row: dict) -> float:
+    """The reward-loss scale a row was trained at (`model.reward_scale`, 1 when not overridden)."""
+    return float(_override_dict(row).get("model.reward_scale", 1))
+
+
 def _ablation_overrides(row: dict) -> dict[str, float] | None:
     """A BTRL row's ablation keys that differ from the report's optima ({} for plain BTRL, an optimum written out
-    included); None for a row of another objective or with any other override."""
-    overrides = dict(o.split("=", 1) for o in row.get("overrides", []) if "=" in o)
+    included); None for a row of another objective or with any other override but the reward scale."""
+    overrides = _override_dict(row)
+    overrides.pop("model.reward_scale", None)
     if overrides.pop("objective", None) != "btrl":
         return None
     changed: dict[str, float] = {}
@@ -291,64 +302,84 @@ def _ablation_overrides(row: dict) -> dict[str, float] | None:
 
 
 def is_ablation(row: dict) -> bool:
-    """A row of `--ablations`' changed-key variants (`btrl_w0.1`, ...): kept out of the other tables and figures,
-    which plain `btrl` stays in."""
+    """A row of `--ablations`' changed-key variants (`btrl_w0.1`, `btrl_w0.1_r100`, ...): kept out of the other
+    tables and figures, which plain `btrl` (at any reward scale) stays in."""
     return bool(_ablation_overrides(row))
 
 
-def ablation_points(rows: list[dict], updates: int, target: str = "state", data: str = "random"
-                    ) -> dict[tuple[str, str], dict[str, list[tuple[float, float, float, float, int]]]]:
-    """Per task x background with a non-default point, per ablation key: [(value, mean, min, max, seeds)] of
-    `target` R² at `updates`, values ascending. A key with only the default row is left out."""
+# An ablation panel's setting: the task, background, reward scale and probe dataset its points share.
+AblationSetting = tuple[str, str, float, str]
+
+
+def ablation_points(rows: list[dict], updates: int, target: str = "state"
+                    ) -> dict[AblationSetting, dict[str, list[tuple[float, float, float, float, int]]]]:
+    """Per setting (task, background, reward scale, probe data) with a non-default point, per ablation key:
+    [(value, mean, min, max, seeds)] of `target` R² at `updates`, values ascending. A key with only the default
+    row is left out."""
     # Per point, per seed: a seed probed twice (two labels of the same run) counts once, its mean.
-    groups: dict[tuple[str, str, str, float], dict[int, list[float]]] = {}
+    groups: dict[tuple[AblationSetting, str, float], dict[int, list[float]]] = {}
     for r in rows:
-        if (r.get("updates") != updates or r["target"] != target or data_of(r) != data
-                or r.get("r2_mean") is None):
+        if r.get("updates") != updates or r["target"] != target or r.get("r2_mean") is None:
             continue
+        setting = (r["task"], r["background"], ablation_scale(r), data_of(r))
         for key in REPORT_ABLATIONS:
             value = ablation_value(r, key)
             if value is not None:
-                groups.setdefault((r["task"], r["background"], key, value), {}).setdefault(
-                    r["seed"], []).append(r["r2_mean"])
-    out: dict[tuple[str, str], dict[str, list]] = {}
-    for (task, background, key, value), by_seed in sorted(groups.items()):
+                groups.setdefault((setting, key, value), {}).setdefault(r["seed"], []).append(r["r2_mean"])
+    out: dict[AblationSetting, dict[str, list]] = {}
+    for (setting, key, value), by_seed in sorted(groups.items()):
         x = [float(np.mean(v)) for v in by_seed.values()]
-        out.setdefault((task, background), {}).setdefault(key, []).append(
+        out.setdefault(setting, {}).setdefault(key, []).append(
             (value, float(np.mean(x)), float(np.min(x)), float(np.max(x)), len(x)))
-    return {tb: {k: p for k, p in keys.items() if len(p) > 1} for tb, keys in out.items()
+    return {s: {k: p for k, p in keys.items() if len(p) > 1} for s, keys in out.items()
             if any(len(p) > 1 for p in keys.values())}
 
 
-def _reference_level(rows: list[dict], variant: str, task: str, background: str, updates: int,
-                     target: str = "state") -> float | None:
-    """Mean R² over seeds of one variant (e.g. `none`) at an update count (controls: at 0), or None."""
-    x = [r["r2_mean"] for r in rows if (r["variant"], r["task"], r["background"], r["target"]) ==
-         (variant, task, background, target) and r.get("updates") in (updates, 0) and data_of(r) == "random"
-         and r.get("r2_mean") is not None]
+def ablation_floor(rows: list[dict], setting: AblationSetting, updates: int, target: str = "state"
+                   ) -> float | None:
+    """Mean R² over seeds of `objective=none` in an ablation's setting (its reward scale and probe data) at
+    `updates`, or None: the floor the BTRL points are read against."""
+    task, background, scale, data = setting
+    x = [r["r2_mean"] for r in rows
+         if (r["task"], r["background"], r["target"], r.get("updates"), data_of(r)) ==
+         (task, background, target, updates, data) and r.get("r2_mean") is not None
+         and ablation_scale(r) == scale and {k: v for k, v in _override_dict(r).items()
+                                              if k != "model.reward_scale"} == {"objective": "none"}]
     return float(np.mean(x)) if x else None
 
 
+def _setting_title(setting: AblationSetting) -> str:
+    task, background, scale, data = setting
+    shown = "clean" if background == "none" else f"natural ({background})"
+    reward = "" if scale == 1 else f", reward × {scale:g}"
+    episodes = "random actions" if data == "random" else f"{data.split(':', 1)[-1]}'s actor"
+    return f"{task}, {shown}{reward}\nepisodes of {episodes}"
+
+
 def ablation_table(rows: list[dict], updates: int) -> str:
-    """The ablations' state R² per key x value x task x background, with `none`'s at the same count beside it."""
+    """The ablations' state R² per key x value x setting, with `none`'s in the same setting beside it."""
     points = ablation_points(rows, updates)
-    lines = ["| ablation | value | task | background | state R² | seeds | `none` | report |",
-             "|---|---|---|---|---|---|---|---|"]
-    for (task, background), keys in points.items():
-        floor = _reference_level(rows, "none", task, background, updates)
+    lines = ["| ablation | value | task | background | reward scale | probe data | state R² | seeds | `none` "
+             "| report |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for setting, keys in points.items():
+        task, background, scale, data = setting
+        floor = ablation_floor(rows, setting, updates)
         for key, values in keys.items():
             best, claim = REPORT_ABLATIONS[key]
             for value, mean, low, high, n in values:
                 mark = claim.removeprefix("report: ") if value == best else ""
-                lines.append(f"| {key} | {value:g} | {task} | {background} | {mean:.2f} ({low:.2f}–{high:.2f}) | {n} "
+                lines.append(f"| {key} | {value:g} | {task} | {background} | {scale:g} | {data} "
+                             f"| {mean:.2f} ({low:.2f}–{high:.2f}) | {n} "
                              f"| {'–' if floor is None else f'{floor:.2f}'} | {mark} |")
     return "\n".join(lines)
 
 
 def plot_ablations(rows: list[dict], path: Path, updates: int) -> None:
-    """State R² at `updates` against each ablation key's value (a row of panels per task x background): mean over
-    seeds with min–max whiskers, `none` at the same count as the floor, the best action control as a grey line,
-    the report's best value as a vertical line labelled with what the report found by returns."""
+    """State R² at `updates` against each ablation key's value (a row of panels per task x background x reward
+    scale x probe dataset): mean over seeds with min–max whiskers, `none` in the same setting as the floor, the
+    best action control as a grey line, the report's best value as a vertical line labelled with what the report
+    found by returns."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -361,8 +392,9 @@ def plot_ablations(rows: list[dict], path: Path, updates: int) -> None:
     keys = list(REPORT_ABLATIONS)
     fig, axes = plt.subplots(len(points), len(keys), figsize=(4.3 * len(keys), 3.4 * len(points)), squeeze=False)
     controls = best_controls(rows)
-    for i, ((task, background), by_key) in enumerate(points.items()):
-        floor = _reference_level(rows, "none", task, background, updates)
+    for i, (setting, by_key) in enumerate(points.items()):
+        task, background, _, data = setting
+        floor = ablation_floor(rows, setting, updates)
         for j, key in enumerate(keys):
             ax = axes[i, j]
             best, claim = REPORT_ABLATIONS[key]
@@ -377,7 +409,7 @@ def plot_ablations(rows: list[dict], path: Path, updates: int) -> None:
                 ax.text(0.5, 0.5, "not measured", ha="center", va="center", transform=ax.transAxes, color="gray")
             if floor is not None:
                 ax.axhline(floor, color="black", ls="--", lw=1.2, label="none (floor)")
-            control = controls.get((task, background, "random"))
+            control = controls.get((task, background, data))
             if control:
                 ax.axhline(control[1], color="tab:gray", ls=":", lw=1.2, label=f"{control[0]} (no model)")
             ax.axvline(best, color="tab:red", lw=1, alpha=0.6, label=claim)
@@ -385,7 +417,7 @@ def plot_ablations(rows: list[dict], path: Path, updates: int) -> None:
             ax.set_ylim(-0.2, 1.0)
             ax.set_xlabel(ABLATION_TITLES[key])
             ax.set_ylabel("state R² (posterior)")
-            ax.set_title(f"{task}, {'clean' if background == 'none' else f'natural ({background})'}", fontsize=9)
+            ax.set_title(_setting_title(setting), fontsize=8)
             ax.legend(fontsize=7, loc="upper right")
     fig.suptitle(f"The report's BTRL ablations read on the latent at {updates} updates "
                  "(mean over seeds, whiskers: min–max)", fontsize=9)
