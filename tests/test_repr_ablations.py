@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from btrl.analysis import report
-from btrl.analysis.representation import (REPORT_ABLATIONS, ablation_floor, ablation_points, ablation_scale,
-                                          ablation_table, ablation_value, is_ablation, plot_ablations)
+from btrl.analysis.representation import (REPORT_ABLATIONS, ablation_floor, ablation_points, ablation_table,
+                                          ablation_value, is_ablation, plot_ablations, reward_scale_of)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_repr  # noqa: E402
@@ -95,10 +95,10 @@ def test_a_row_sits_on_an_axis_only_when_it_is_plain_btrl_with_at_most_that_key_
     assert not is_ablation(explicit) and is_ablation(weight)
     # a reward scale is the setting, not a change of BTRL: plain BTRL at x100 is on every axis and no ablation row
     scaled = _row("btrl_r100", ["objective=btrl", "model.reward_scale=100"], 0, 0)
-    assert ablation_value(scaled, "weight") == 0.001 and ablation_scale(scaled) == 100 and not is_ablation(scaled)
+    assert ablation_value(scaled, "weight") == 0.001 and reward_scale_of(scaled) == 100 and not is_ablation(scaled)
     scaled_weight = _row("btrl_w0.1_r100", ["objective=btrl", "objective.weight=0.1", "model.reward_scale=100"], 0, 0)
     assert ablation_value(scaled_weight, "weight") == 0.1 and is_ablation(scaled_weight)
-    assert ablation_scale(weight) == 1
+    assert reward_scale_of(weight) == 1
 
 
 def test_ablation_points_table_and_figure_from_rows(tmp_path):

@@ -86,6 +86,19 @@ def test_plot_curves_draws_one_line_per_variant_and_dataset(tmp_path):
         plot_curves(rows, tmp_path / "none.png", "cheetah_run", "builtin")
 
 
+def test_a_reward_scale_gets_its_own_panel_with_the_datasets_oracle_as_its_ceiling(tmp_path):
+    rows = _synthetic_rows()
+    for r in [r for r in rows if r["variant"] in ("none", "btrl") and r["data"] == "random"]:
+        rows.append(dict(r, variant=f"{r['variant']}_r100", overrides=[f"objective={r['variant']}",
+                                                                        "model.reward_scale=100"]))
+    drawn = plot_curves(rows, tmp_path / "curves.png", "cartpole_swingup", "builtin")
+    assert drawn == {"random": ["none", "btrl", "oracle_w10"], "random x100": ["oracle_w10", "none_r100", "btrl_r100"],
+                     "policy:best": ["none", "btrl", "oracle_w10"]}
+    from PIL import Image
+    width, height = Image.open(tmp_path / "curves.png").size
+    assert height > 1.8 * 4.5 * 90 and width < 2.2 * 7.5 * 90  # three panels in two columns
+
+
 def test_the_table_keeps_datasets_apart_and_reads_each_against_the_best_action_control():
     rows = [r for r in _synthetic_rows() if r["updates"] in (0, 2000)]
     # the two datasets are never averaged together

@@ -23,6 +23,15 @@ def data_of(row: dict) -> str:
     return row.get("data", "random")
 
 
+def _override_dict(row: dict) -> dict[str, str]:
+    return dict(o.split("=", 1) for o in row.get("overrides", []) if "=" in o)
+
+
+def reward_scale_of(row: dict) -> float:
+    """The reward-loss scale a row was trained at (`model.reward_scale`, 1 when not overridden)."""
+    return float(_override_dict(row).get("model.reward_scale", 1))
+
+
 def variant_label(variant: str, data: str) -> str:
     """How a variant on a dataset is shown: the variant alone on the random dataset, else with the dataset."""
     return variant if data == "random" else f"{variant} ({data})"
@@ -198,7 +207,8 @@ def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dic
 
     Per variant the mean over seeds with a min–max band; `oracle_*` variants (a state head on the latent) dashed,
     the ceiling; `none` (and `none_*`: no representation objective) black, the floor; each action-history
-    control `actions@W` a grey horizontal line. Returns the variants drawn per dataset.
+    control `actions@W` a grey horizontal line. A dataset's variants at another reward scale (`model.reward_scale`)
+    get their own panel. Returns the variants drawn per panel: the dataset, `<dataset> x<scale>` past scale 1.
     """
     import matplotlib
 
@@ -210,21 +220,35 @@ def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dic
         raise ValueError(f"no probe rows with an update count for {task} on background {background}")
     levels = {(s["data"], s["variant"]): s["mean"] for s in summarize(rows)
               if is_control(s["variant"]) and (s["task"], s["background"], s["target"]) == (task, background, "state")}
-    fig, axes = plt.subplots(1, len(lines), figsize=(7.5 * len(lines), 4.5), squeeze=False)
+    # One panel per dataset x reward scale: a scale changes what the latent is asked to hold, so its curves are
+    # read against the floor of their own scale. The oracles (the ceiling) are drawn in every panel of their dataset.
+    scale = {r["variant"]: reward_scale_of(r) for r in rows}
+    panels: dict[tuple[str, float], dict[str, list]] = {}
+    for d, by_variant in lines.items():
+        for s in sorted({scale.get(v, 1.0) for v in by_variant if not v.startswith("oracle")}) or [1.0]:
+            panels[d, s] = {v: p for v, p in by_variant.items() if v.startswith("oracle") or scale.get(v, 1.0) == s}
+    columns = min(2, len(panels))
+    grid_rows = -(-len(panels) // columns)
+    fig, axes = plt.subplots(grid_rows, columns, figsize=(7.5 * columns, 4.5 * grid_rows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
     colours = iter(plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4)
     colour: dict[str, str] = {}
     drawn: dict[str, list[str]] = {}
-    for ax, (d, by_variant) in zip(axes[0], lines.items()):
+    for ax, ((d, reward_scale), by_variant) in zip(axes.flat, panels.items()):
+        panel = d if reward_scale == 1 else f"{d} x{reward_scale:g}"
         for v, points in by_variant.items():
             n, mean, low, high = (np.array(column) for column in zip(*points))
             floor, ceiling = v == "none" or v.startswith("none_"), v.startswith("oracle")
             if v not in colour:
                 colour[v] = "black" if v == "none" else next(colours)
-            name = f"{v} (ceiling)" if ceiling else f"{v} (floor)" if floor else v
+            other = ceiling and scale.get(v, 1.0) != reward_scale  # an oracle drawn beside another scale
+            name = (f"{v} (ceiling, reward × {scale.get(v, 1.0):g})" if other else f"{v} (ceiling)" if ceiling
+                    else f"{v} (floor)" if floor else v)
             ax.plot(n, mean, marker="o", ms=3, color=colour[v], ls="--" if ceiling else "-",
                     lw=2.2 if floor else 1.5, label=name)
             ax.fill_between(n, low, high, color=colour[v], alpha=0.15, lw=0)
-            drawn.setdefault(d, []).append(v)
+            drawn.setdefault(panel, []).append(v)
         for style, (control, level) in zip(CONTROL_STYLES, [(k[1], x) for k, x in levels.items() if k[0] == d]):
             ax.axhline(level, color="tab:gray", ls=style, lw=1.2,
                        label=f"{control}: last {control.split('@')[1]} actions, no model")
@@ -239,7 +263,8 @@ def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dic
         ax.set_ylabel("state R² (posterior, held-out episodes)")
         run = d.split(":", 1)[-1]
         shown = "random actions held 1-20 steps" if d == "random" else f"run {run}'s actor, on clean frames"
-        ax.set_title(f"{task}, background {background}: episodes of {shown}", fontsize=9)
+        reward = "" if reward_scale == 1 else f", reward × {reward_scale:g}"
+        ax.set_title(f"{task}, background {background}{reward}: episodes of {shown}", fontsize=9)
         ax.legend(fontsize=7, loc="upper left")
     fig.suptitle("Linear probes of the frozen latent during training (mean over seeds, band: min-max)", fontsize=9)
     fig.tight_layout()
@@ -265,7 +290,7 @@ def ablation_value(row: dict, key: str) -> float | None:
     """Where a row sits on ablation `key`'s axis: the value of `objective.<key>` of its `objective=btrl` run (the
     report's optimum when not overridden); None for a row that is not plain BTRL with at most that key changed
     (another objective, another key, or any other override such as a prior target). A reward scale is the
-    setting the axis is measured in (`ablation_scale`), not a change of BTRL."""
+    setting the axis is measured in (`reward_scale_of`), not a change of BTRL."""
     overrides = _ablation_overrides(row)
     if overrides is None:
         return None
@@ -273,15 +298,6 @@ def ablation_value(row: dict, key: str) -> float | None:
     if overrides:
         return None
     return REPORT_ABLATIONS[key][0] if value is None else value
-
-
-def _override_dict(row: dict) -> dict[str, str]:
-    return dict(o.split("=", 1) for o in row.get("overrides", []) if "=" in o)
-
-
-def ablation_scale(row: dict) -> float:
-    """The reward-loss scale a row was trained at (`model.reward_scale`, 1 when not overridden)."""
-    return float(_override_dict(row).get("model.reward_scale", 1))
 
 
 def _ablation_overrides(row: dict) -> dict[str, float] | None:
@@ -321,7 +337,7 @@ def ablation_points(rows: list[dict], updates: int, target: str = "state"
     for r in rows:
         if r.get("updates") != updates or r["target"] != target or r.get("r2_mean") is None:
             continue
-        setting = (r["task"], r["background"], ablation_scale(r), data_of(r))
+        setting = (r["task"], r["background"], reward_scale_of(r), data_of(r))
         for key in REPORT_ABLATIONS:
             value = ablation_value(r, key)
             if value is not None:
@@ -343,7 +359,7 @@ def ablation_floor(rows: list[dict], setting: AblationSetting, updates: int, tar
     x = [r["r2_mean"] for r in rows
          if (r["task"], r["background"], r["target"], r.get("updates"), data_of(r)) ==
          (task, background, target, updates, data) and r.get("r2_mean") is not None
-         and ablation_scale(r) == scale and {k: v for k, v in _override_dict(r).items()
+         and reward_scale_of(r) == scale and {k: v for k, v in _override_dict(r).items()
                                               if k != "model.reward_scale"} == {"objective": "none"}]
     return float(np.mean(x)) if x else None
 
