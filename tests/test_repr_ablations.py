@@ -34,6 +34,12 @@ def test_the_report_optima_are_btrl_defaults_and_every_ablation_variant_composes
     # given variants stay and come first; the ablation's are not repeated
     assert bench_repr.parse_args(["--ablations", "--variants", "btrl", "tpc"]).variants[:3] == [
         "btrl", "tpc", "btrl_w0.01:objective=btrl,objective.weight=0.01"]
+    # at reward x 100 every variant is scaled, the floor too, and the rows sit on the same axes as at scale 1
+    scaled = bench_repr.grid_variants(bench_repr.parse_args(["--ablations", "--reward-scales", "100"]))
+    assert [label for label, _ in scaled] == [f"{label}_r100" for label in labels]
+    for (label, overrides), plain in zip(scaled, labels):
+        row = _row(label, overrides, 0, 0.0)
+        assert reward_scale_of(row) == 100 and is_ablation(row) == (plain not in ("none", "btrl"))
     assert bench_repr.parse_args([]).variants == list(bench_repr.DEFAULT_VARIANTS)
     # a variant given and generated (or given twice) trains once; one label with two meanings is an error
     assert bench_repr.parse_args(["--ablations", "--variants", "btrl:objective=btrl"]).variants.count("btrl") == 0
