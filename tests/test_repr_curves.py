@@ -99,6 +99,27 @@ def test_a_reward_scale_gets_its_own_panel_with_the_datasets_oracle_as_its_ceili
     assert height > 1.8 * 4.5 * 90 and width < 2.2 * 7.5 * 90  # three panels in two columns
 
 
+def test_the_curve_table_has_a_column_per_update_count_seeds_per_count_and_the_controls_flat():
+    from btrl.analysis import report
+    rows = _synthetic_rows()
+    rows = [r for r in rows if not (r["variant"] == "none" and r["seed"] == 1 and r["updates"] == 500)]
+    rows += [dict(r, variant="btrl_r100", overrides=["objective=btrl", "model.reward_scale=100"])
+             for r in rows if r["variant"] == "btrl"]
+    res = {"representation": {"rows": rows}}
+    text = report.render_table(res, "representation_curve", " data=policy:best scale=1")
+    lines = text.strip().splitlines()
+    assert lines[0] == "| variant | 500 updates | 2000 updates | seeds |"
+    assert lines[2:] == ["| `none` | 0.10 | 0.21 (0.20–0.22) | 1, 2 |",  # seed 1's 500-update row is missing
+                         "| `btrl` | 0.21 (0.20–0.22) | 0.51 (0.50–0.52) | 2 |",
+                         "| `oracle_w10` | 0.41 (0.40–0.42) | 0.81 (0.80–0.82) | 2 |",
+                         "| `actions@15` (no model) | 0.30 | 0.30 | 1 |",
+                         "| `actions@50` (no model) | 0.35 | 0.35 | 1 |"]
+    assert "`btrl_r100`" in report.render_table(res, "representation_curve", " data=policy:best")  # every scale
+    assert "`btrl`" not in report.render_table(res, "representation_curve", " scale=100")
+    with pytest.raises(ValueError, match="more than one update count"):
+        report.render_table(res, "representation_curve", " task=cheetah_run")
+
+
 def test_the_table_keeps_datasets_apart_and_reads_each_against_the_best_action_control():
     rows = [r for r in _synthetic_rows() if r["updates"] in (0, 2000)]
     # the two datasets are never averaged together

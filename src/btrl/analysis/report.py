@@ -326,6 +326,44 @@ def table_representation_natural(res: Results, updates: str = "2000", task: str 
     return "\n".join(lines)
 
 
+def table_representation_curve(res: Results, task: str = "cartpole_swingup", background: str = "builtin",
+                               data: str = "random", target: str = "state", scale: str = "") -> str:
+    """R² against world-model updates as a table: per variant probed at more than one count (at one reward scale
+    if `scale` is given), a column per count, the mean over seeds with its min–max from 2 seeds, and the seeds
+    per count; the action-history controls below, flat (they have no updates)."""
+    groups: dict[str, dict[int, list[float]]] = {}
+    controls: dict[str, list[float]] = {}
+    for r in res["representation"]["rows"]:
+        if ((r["task"], r["background"], r["target"], representation.data_of(r)) != (task, background, target, data)
+                or r.get("r2_mean") is None or representation.is_ablation(r)):
+            continue
+        if representation.is_control(r["variant"]):
+            controls.setdefault(r["variant"], []).append(r["r2_mean"])
+        elif r.get("updates") and (not scale or representation.reward_scale_of(r) == float(scale)):
+            groups.setdefault(r["variant"], {}).setdefault(int(r["updates"]), []).append(r["r2_mean"])
+    groups = {v: by_count for v, by_count in groups.items() if len(by_count) > 1}
+    if not groups:
+        raise ValueError(f"no {target} rows probed at more than one update count for {task}, {background}, {data}"
+                         + (f", reward scale {scale}" if scale else ""))
+    counts = sorted({n for by_count in groups.values() for n in by_count})
+
+    def cell(x: list[float] | None) -> str:
+        if not x:
+            return "–"
+        mean = _fmt(float(np.mean(x)), 2)
+        return mean if len(x) == 1 else f"{mean} ({_fmt(min(x), 2)}–{_fmt(max(x), 2)})"
+
+    lines = ["| variant | " + " | ".join(f"{n} updates" for n in counts) + " | seeds |",
+             "|---|" + "---|" * len(counts) + "---|"]
+    for v, by_count in groups.items():
+        seeds = [len(by_count.get(n, [])) for n in counts]
+        seeds_text = str(seeds[0]) if len(set(seeds)) == 1 else ", ".join(str(k) if k else "–" for k in seeds)
+        lines.append(f"| `{v}` | " + " | ".join(cell(by_count.get(n)) for n in counts) + f" | {seeds_text} |")
+    for v, x in sorted(controls.items()):
+        lines.append(f"| `{v}` (no model) | " + " | ".join(cell(x) for _ in counts) + f" | {len(x)} |")
+    return "\n".join(lines)
+
+
 def table_background_contrast(res: Results) -> str:
     """Mean CIELAB ΔE between the agent's pixels and the footage behind them, per video and task, and in
     brackets the share of agent pixels under ΔE 10 (reads as the same colour)."""
@@ -583,6 +621,7 @@ TABLES: dict[str, Callable[..., str]] = {
     "representation_ablation": table_representation_ablation,
     "representation_coverage": table_representation_coverage,
     "representation_natural": table_representation_natural,
+    "representation_curve": table_representation_curve,
     "background_contrast": table_background_contrast,
     "speed": table_speed,
     "speed_threads": table_speed_threads,
