@@ -208,6 +208,18 @@ def eval_config(experiment: str, background: str, extra: list[str], objective: s
         return compose(config_name="config", overrides=overrides)
 
 
+def experiment_behavior(experiment: str) -> str:
+    """The behavior group an experiment config chooses (`dreamer_v3` for cpu_best, `dreamer_v1` for cpu)."""
+    from hydra import compose, initialize_config_dir
+
+    import btrl.train  # noqa: F401  (registers the resolvers the config uses)
+    from btrl.config_checks import CONF_DIR
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3", job_name="learn_check"):
+        cfg = compose(config_name="config", overrides=[f"experiment={experiment}"], return_hydra_config=True)
+    return str(cfg.hydra.runtime.choices.behavior)
+
+
 def random_returns(cfg: DictConfig, episodes: int, seed: int = RANDOM_SEED) -> list[float]:
     """Returns of uniform random actions on the eval env of `cfg` (the trainer's eval env seed offset)."""
     from btrl.envs import make_env
@@ -369,7 +381,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--objectives", nargs="+", default=None, help="objective= options (default: btrl dreamer)")
     parser.add_argument("--behaviors", nargs="+", default=None, help="behavior= options (dreamer_v1, dreamer_v3; "
-                        "default: dreamer_v1)")
+                        "default: the experiment's own, e.g. dreamer_v3 for cpu_best)")
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds (default: 0)")
     parser.add_argument("--background", nargs="+", default=None, choices=["builtin", "none"],
                         help="builtin: natural videos; none: clean DMC (tells the agent's faults from the videos'); "
@@ -407,11 +419,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.reproduce:
         reproduce(args)
-    defaults = {"objectives": ["btrl", "dreamer"], "behaviors": ["dreamer_v1"], "seeds": [0],
-                "background": ["builtin"], "experiment": "cpu", "extra": []}
+    defaults = {"objectives": ["btrl", "dreamer"], "seeds": [0], "background": ["builtin"], "experiment": "cpu",
+                "extra": []}
     for key, value in defaults.items():
         if getattr(args, key) is None:
             setattr(args, key, value)
+    if args.behaviors is None:  # every run names its behaviour, so a preset's own must not be overridden by a default
+        args.behaviors = [experiment_behavior(args.experiment)]
     if args.out is None:
         args.out = ROOT / "runs" / "learn_check" / (args.row or "")
     args.random_cache = args.random_cache or args.results / "random_baseline.json"

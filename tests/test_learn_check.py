@@ -140,6 +140,14 @@ def test_dry_run_merges_a_row_into_the_results_and_reproduces_it(tmp_path):
         learn_check.parse_args(["--reproduce", "nope", "--results", str(results)])
 
 
+def test_the_behaviour_defaults_to_the_experiments_own():
+    # cpu_best's result is DreamerV3's behaviour: a bare --experiment cpu_best must not train dreamer_v1
+    assert learn_check.parse_args(["--experiment", "cpu_best"]).behaviors == ["dreamer_v3"]
+    assert learn_check.parse_args([]).behaviors == ["dreamer_v1"]  # experiment=cpu's
+    assert learn_check.parse_args(["--experiment", "cpu_best", "--behaviors", "dreamer_v1"]).behaviors == [
+        "dreamer_v1"]
+
+
 def _fake_run(run_dir: Path, steps: int, checkpoint_at: int | None, minutes: float) -> None:
     """A run directory as btrl-train leaves it: its config, metrics and (at env step checkpoint_at) a checkpoint."""
     (run_dir / ".hydra").mkdir(parents=True)
