@@ -92,7 +92,7 @@ def test_a_reward_scale_gets_its_own_panel_with_the_datasets_oracle_as_its_ceili
         rows.append(dict(r, variant=f"{r['variant']}_r100", overrides=[f"objective={r['variant']}",
                                                                         "model.reward_scale=100"]))
     drawn = plot_curves(rows, tmp_path / "curves.png", "cartpole_swingup", "builtin")
-    assert drawn == {"random": ["none", "btrl", "oracle_w10"], "random x100": ["oracle_w10", "none_r100", "btrl_r100"],
+    assert drawn == {"random": ["none", "btrl", "oracle_w10"], "random x100": ["none_r100", "oracle_w10", "btrl_r100"],
                      "policy:best": ["none", "btrl", "oracle_w10"]}
     from PIL import Image
     width, height = Image.open(tmp_path / "curves.png").size

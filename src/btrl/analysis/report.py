@@ -330,7 +330,7 @@ def table_representation_curve(res: Results, task: str = "cartpole_swingup", bac
                                data: str = "random", target: str = "state", scale: str = "") -> str:
     """R² against world-model updates as a table: per variant probed at more than one count (at one reward scale
     if `scale` is given), a column per count, the mean over seeds with its min–max from 2 seeds, and the seeds
-    per count; the action-history controls below, flat (they have no updates)."""
+    per count; `none*` first, the rest by name; the action-history controls below, flat (they have no updates)."""
     groups: dict[str, dict[int, list[float]]] = {}
     controls: dict[str, list[float]] = {}
     for r in res["representation"]["rows"]:
@@ -341,7 +341,8 @@ def table_representation_curve(res: Results, task: str = "cartpole_swingup", bac
             controls.setdefault(r["variant"], []).append(r["r2_mean"])
         elif r.get("updates") and (not scale or representation.reward_scale_of(r) == float(scale)):
             groups.setdefault(r["variant"], {}).setdefault(int(r["updates"]), []).append(r["r2_mean"])
-    groups = {v: by_count for v, by_count in groups.items() if len(by_count) > 1}
+    # The floor (`none`, `none_r100`, ...) first, then by name: the same order on every dataset and target.
+    groups = {v: groups[v] for v in sorted(groups, key=lambda v: (not v.startswith("none"), v)) if len(groups[v]) > 1}
     if not groups:
         raise ValueError(f"no {target} rows probed at more than one update count for {task}, {background}, {data}"
                          + (f", reward scale {scale}" if scale else ""))

@@ -226,13 +226,15 @@ def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dic
     panels: dict[tuple[str, float], dict[str, list]] = {}
     for d, by_variant in lines.items():
         for s in sorted({scale.get(v, 1.0) for v in by_variant if not v.startswith("oracle")}) or [1.0]:
-            panels[d, s] = {v: p for v, p in by_variant.items() if v.startswith("oracle") or scale.get(v, 1.0) == s}
+            shown = [v for v in by_variant if v.startswith("oracle") or scale.get(v, 1.0) == s]
+            panels[d, s] = {v: by_variant[v] for v in sorted(shown, key=lambda v: not v.startswith("none"))}
     columns = min(2, len(panels))
     grid_rows = -(-len(panels) // columns)
     fig, axes = plt.subplots(grid_rows, columns, figsize=(7.5 * columns, 4.5 * grid_rows), squeeze=False)
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
-    colours = iter(plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4)
+    # Grey is the action controls' colour, black the floor's: the curves take the rest of the cycle.
+    colours = iter([c for c in plt.rcParams["axes.prop_cycle"].by_key()["color"] if c != "#7f7f7f"] * 4)
     colour: dict[str, str] = {}
     drawn: dict[str, list[str]] = {}
     for ax, ((d, reward_scale), by_variant) in zip(axes.flat, panels.items()):
@@ -241,7 +243,7 @@ def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dic
             n, mean, low, high = (np.array(column) for column in zip(*points))
             floor, ceiling = v == "none" or v.startswith("none_"), v.startswith("oracle")
             if v not in colour:
-                colour[v] = "black" if v == "none" else next(colours)
+                colour[v] = "black" if floor else next(colours)
             other = ceiling and scale.get(v, 1.0) != reward_scale  # an oracle drawn beside another scale
             name = (f"{v} (ceiling, reward × {scale.get(v, 1.0):g})" if other else f"{v} (ceiling)" if ceiling
                     else f"{v} (floor)" if floor else v)
