@@ -4,6 +4,7 @@ btrl.analysis.representation's curve figure and control-relative table, at --qui
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,17 @@ import torch
 from cli import python, train
 from btrl.analysis.representation import curves, plot_curves, summarize, table
 from btrl.envs import list_videos, make_env
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> Path:
+    """The --quick natural-cartpole dataset, rendered once for this file's benchmark calls (each gets a copy)."""
+    folder = tmp_path_factory.mktemp("rendered")
+    proc = python("benchmarks/bench_repr.py", "--quick", "--report-only", "--tasks", "cartpole_swingup",
+                  "--backgrounds", "builtin", "--variants", "none", "--cache", folder / "data",
+                  "--out", folder / "repr.json", "--figure", folder / "repr.png", "--jobs", "0", timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return folder / "data"
 
 
 def bench_repr(tmp_path: Path, *args: str, out: str = "repr.json") -> dict:
@@ -138,21 +150,23 @@ def test_the_table_keeps_datasets_apart_and_reads_each_against_the_best_action_c
 
 
 # ---------------------------------------------------------------------------------------------- the benchmark
-def test_action_controls_are_on_by_default_for_every_task(tmp_path):
+def test_action_controls_are_on_by_default_for_every_task(rendered, tmp_path):
+    shutil.copytree(rendered, tmp_path / "data")  # cheetah's dataset is rendered here
     proc = python("benchmarks/bench_repr.py", "--quick", "--report-only", "--tasks", "cartpole_swingup",
-                  "cheetah_run", "--variants", "none", "--cache", tmp_path / "data", "--out", tmp_path / "repr.json",
-                  "--figure", tmp_path / "repr.png", "--jobs", "0", timeout=600)
+                  "cheetah_run", "--backgrounds", "builtin", "--variants", "none", "--cache", tmp_path / "data",
+                  "--out", tmp_path / "repr.json", "--figure", tmp_path / "repr.png", "--jobs", "0", timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = json.loads((tmp_path / "repr.json").read_text())["rows"]
     assert {(r["variant"], r["task"], r["background"], r["target"], r["data"]) for r in rows} == {
         (f"actions@{w}", t, b, g, "random") for w in (15, 50) for t in ("cartpole_swingup", "cheetah_run")
-        for b in ("none", "builtin") for g in ("state", "reward")}
+        for b in ("builtin",) for g in ("state", "reward")}
     assert all(np.isfinite(r["r2_mean"]) for r in rows)
     assert "state R² natural − best actions@W" in proc.stdout
 
 
 @pytest.mark.slow
-def test_probe_at_two_counts_probes_one_run_twice_and_matches_a_run_of_the_first_count(tmp_path):
+def test_probe_at_two_counts_probes_one_run_twice_and_matches_a_run_of_the_first_count(rendered, tmp_path):
+    shutil.copytree(rendered, tmp_path / "data")
     # A checkpoint after every update: it changes nothing the run computes, and is gone once the rows are stored.
     curve = bench_repr(tmp_path, "--variants", "none", "--probe-at", "2", "4", "--controls", "--checkpoint-every", "1")
     assert (tmp_path / "data" / "checkpoints").is_dir() and not list((tmp_path / "data" / "checkpoints").iterdir())
@@ -179,7 +193,8 @@ def cartpole_run(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_policy_dataset_is_the_runs_actor_on_clean_frames_recorded_natural(cartpole_run, tmp_path):
+def test_policy_dataset_is_the_runs_actor_on_clean_frames_recorded_natural(cartpole_run, rendered, tmp_path):
+    shutil.copytree(rendered, tmp_path / "data")
     from btrl.replay import EpisodeReplay
     from btrl.restore import restore_run
 
