@@ -318,7 +318,8 @@ def load_set(directory: Path, name: str) -> list[dict]:
 def train_world_model(world_model, replay, updates: int, batch: int, length: int, lr: float, eps: float,
                       clip: float, precision: str, seed: int, state_supervision: float = 0.0,
                       on_update: Callable[[int, list[float]], None] | None = None, checkpoint: Path | None = None,
-                      checkpoint_every: int = 0, extra: dict | None = None) -> list[float]:
+                      checkpoint_every: int = 0, extra: dict | None = None,
+                      terms: list[dict[str, float]] | None = None) -> list[float]:
     """Offline world-model training on `replay` as the Trainer does it; returns the model loss per update.
 
     state_supervision > 0: the oracle (split_state_supervision); its head's MSE on the state, standardised
@@ -329,6 +330,8 @@ def train_world_model(world_model, replay, updates: int, batch: int, length: int
     losses, both RNG streams and `extra` (the caller's own state, e.g. the rows probed so far) go to `checkpoint`;
     a call that finds the file continues from it (restoring `extra` in place), with the updates an uninterrupted
     run would have made. The caller deletes it once the run's results are safe.
+    terms: a list the scalar metrics of every update are appended to (`loss/objective`, `loss/reward`, `loss/kl`,
+    the objective's own terms, ...), checkpointed with the rest, so that a probe can say what the loss was made of.
     """
     import torch
 
@@ -358,11 +361,13 @@ def train_world_model(world_model, replay, updates: int, batch: int, length: int
         if extra is not None:
             extra.clear()
             extra.update(saved["extra"])
+        if terms is not None:  # checkpoints from before the field have none: their updates are not in it
+            terms[:] = saved.get("terms", [])
         print(f"  resuming {checkpoint.name} at update {len(losses)} of {updates}", flush=True)
     for _ in range(len(losses), updates):
         data = {k: torch.as_tensor(v) for k, v in replay.sample(batch, length, keys=keys).items()}
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-            loss, _, post = world_model.loss(data)
+            loss, metrics, post = world_model.loss(data)
             if head is not None:
                 target = (data["state"] - state_mean) / state_std  # (B, T, S)
                 loss = loss + state_supervision * (head(post.feat).float() - target).pow(2).mean()
@@ -372,6 +377,8 @@ def train_world_model(world_model, replay, updates: int, batch: int, length: int
         if torch.isfinite(loss):
             optimizer.step()
         losses.append(float(loss.detach()))
+        if terms is not None:
+            terms.append({k: float(v) for k, v in metrics.items() if torch.is_tensor(v) and v.numel() == 1})
         if on_update is not None:
             on_update(len(losses), losses)
         n = len(losses)
@@ -379,7 +386,8 @@ def train_world_model(world_model, replay, updates: int, batch: int, length: int
             checkpoint.parent.mkdir(parents=True, exist_ok=True)
             saved = {"model": world_model.state_dict(), "optimizer": optimizer.state_dict(),
                      "head": None if head is None else head.state_dict(), "losses": losses,
-                     "torch_rng": torch.get_rng_state(), "replay_rng": replay.sampling_state, "extra": extra or {}}
+                     "torch_rng": torch.get_rng_state(), "replay_rng": replay.sampling_state, "extra": extra or {},
+                     "terms": terms or []}
             torch.save(saved, checkpoint.with_suffix(".tmp"))
             checkpoint.with_suffix(".tmp").replace(checkpoint)  # whole or not at all, if killed while writing
     return losses
@@ -426,6 +434,7 @@ def run_one(job: tuple) -> list[dict]:
     # What a resumed run takes back from its checkpoint: the rows of the counts probed so far, the training time.
     state: dict = {"rows": [], "train_seconds": 0.0}
     clock = {"last": time.perf_counter()}
+    terms: list[dict[str, float]] = []  # per update: the loss's terms (train_world_model appends)
 
     def probe(n: int, losses: list[float]) -> None:
         start = time.perf_counter()
@@ -441,11 +450,15 @@ def run_one(job: tuple) -> list[dict]:
                        for data, (train, test) in sets.items()}
         clock["last"] = time.perf_counter()
         probe_seconds = clock["last"] - start
+        # What the loss was made of over the last 20 updates: which term a falling probe follows.
+        recent = terms[-20:]
+        loss_terms = {k: float(np.mean([t[k] for t in recent if k in t])) for k in (recent[-1] if recent else {})}
         for data, by_target in results.items():
             for target, r in by_target.items():
                 state["rows"].append(_row(label, overrides, task, background, seed, data, target, r, updates=n,
                                           run_updates=run_updates, final_loss=float(np.mean(losses[-20:])),
-                                          train_seconds=train_seconds, probe_seconds=probe_seconds / len(results)))
+                                          train_seconds=train_seconds, probe_seconds=probe_seconds / len(results),
+                                          loss_terms=loss_terms))
             print(f"  {label:<14} {task:<17} {background:<8} seed {seed} {data} @ {n}: "
                   + "  ".join(f"{target} {r['r2_mean']:.2f}" for target, r in by_target.items()
                               if r["r2_mean"] is not None) + f"  ({train_seconds:.0f} s train)", flush=True)
@@ -456,7 +469,7 @@ def run_one(job: tuple) -> list[dict]:
     train_world_model(world_model, replay, run_updates, batch, length, cfg.agent.model_lr, eps,
                       clip, resolve_precision(cfg.trainer.precision, torch.device("cpu")), seed,
                       state_supervision, on_update=probe, checkpoint=checkpoint_path(job),
-                      checkpoint_every=args.checkpoint_every, extra=state)
+                      checkpoint_every=args.checkpoint_every, extra=state, terms=terms)
     return state["rows"]
 
 

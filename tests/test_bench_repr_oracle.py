@@ -93,14 +93,19 @@ def test_a_run_stopped_after_a_checkpoint_and_resumed_makes_the_updates_of_an_un
                            hidden=16, reward_units=16, reward_layers=1)
         return model, replay
 
-    def train(on_update=None, checkpoint=None, extra=None) -> tuple[WorldModel, list[float]]:
+    def train(on_update=None, checkpoint=None, extra=None, terms=None) -> tuple[WorldModel, list[float]]:
         model, replay = fresh()
         losses = bench_repr.train_world_model(model, replay, 8, 4, 8, 3e-3, 1e-5, 100.0, "float32", 3,
                                               state_supervision=supervision, on_update=on_update,
-                                              checkpoint=checkpoint, checkpoint_every=2, extra=extra)
+                                              checkpoint=checkpoint, checkpoint_every=2, extra=extra, terms=terms)
         return model, list(losses)
 
-    whole, whole_losses = train()
+    whole_terms: list[dict] = []
+    whole, whole_losses = train(terms=whole_terms)
+    # every update's loss terms; without the oracle's head the model loss is the sum of the scaled terms
+    assert len(whole_terms) == 8 and {"loss/objective", "loss/reward", "loss/kl", "loss/model"} <= whole_terms[0].keys()
+    if not supervision:
+        assert [t["loss/model"] for t in whole_terms] == pytest.approx(whole_losses, rel=1e-6)
     checkpoint = tmp_path / "ckpt" / "run.pt"
     seen: dict = {"probed": []}
 
@@ -110,12 +115,15 @@ def test_a_run_stopped_after_a_checkpoint_and_resumed_makes_the_updates_of_an_un
             raise _Stop
 
     with pytest.raises(_Stop):
-        train(stop_after_five, checkpoint, seen)
+        train(stop_after_five, checkpoint, seen, [])
     assert checkpoint.exists() and not checkpoint.with_suffix(".tmp").exists()
     assert torch.load(checkpoint, weights_only=False)["losses"] == pytest.approx(whole_losses[:4], abs=0)
     resumed_state: dict = {}
-    resumed, resumed_losses = train(lambda n, losses: resumed_state["probed"].append(n), checkpoint, resumed_state)
+    resumed_terms: list[dict] = []
+    resumed, resumed_losses = train(lambda n, losses: resumed_state["probed"].append(n), checkpoint, resumed_state,
+                                    resumed_terms)
     assert resumed_losses == whole_losses  # bit for bit: the same batches and the same steps
+    assert resumed_terms == whole_terms  # updates 1-4 from the checkpoint, 5-8 made again
     for (name, a), b in zip(whole.state_dict().items(), resumed.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
     assert resumed_state["probed"] == [1, 2, 3, 4, 5, 6, 7, 8]  # the saved calls 1-4, then 5-8 after the resume

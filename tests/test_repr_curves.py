@@ -176,6 +176,10 @@ def test_probe_at_two_counts_probes_one_run_twice_and_matches_a_run_of_the_first
     early, late = _state(rows, "none", 2), _state(rows, "none", 4)
     # a second probe of a further-trained model, not a copy of the first
     assert early["r2"] != late["r2"] and early["final_loss"] != late["final_loss"]
+    # what the loss was made of at each count: its terms over the same last updates as final_loss
+    assert {"loss/objective", "loss/reward", "loss/kl"} <= late["loss_terms"].keys()
+    assert late["loss_terms"]["loss/model"] == pytest.approx(late["final_loss"], rel=1e-5)
+    assert early["loss_terms"] != late["loss_terms"]
     assert late["train_seconds"] > early["train_seconds"]
     assert (tmp_path / "repr_curves_cartpole_swingup_builtin.png").stat().st_size > 10_000
     # The first 2 updates of the curve's run are those of a 2-update run: its point is that run's model.
