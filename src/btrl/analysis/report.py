@@ -342,7 +342,8 @@ def table_representation_curve(res: Results, task: str = "cartpole_swingup", bac
         elif r.get("updates") and (not scale or representation.reward_scale_of(r) == float(scale)):
             groups.setdefault(r["variant"], {}).setdefault(int(r["updates"]), []).append(r["r2_mean"])
     # The floor (`none`, `none_r100`, ...) first, then by name: the same order on every dataset and target.
-    groups = {v: groups[v] for v in sorted(groups, key=lambda v: (not v.startswith("none"), v)) if len(groups[v]) > 1}
+    order = sorted(groups, key=lambda v: (not representation.is_floor(v), v))
+    groups = {v: groups[v] for v in order if len(groups[v]) > 1}
     if not groups:
         raise ValueError(f"no {target} rows probed at more than one update count for {task}, {background}, {data}"
                          + (f", reward scale {scale}" if scale else ""))

@@ -37,6 +37,11 @@ def variant_label(variant: str, data: str) -> str:
     return variant if data == "random" else f"{variant} ({data})"
 
 
+def is_floor(variant: str) -> bool:
+    """The objective-free floor a curve is read against: `none` and its variants (`none_r100`, ...)."""
+    return variant == "none" or variant.startswith("none_")
+
+
 def is_control(variant: str) -> bool:
     """The model-free action-history controls (`actions@W`)."""
     return variant.startswith("actions@")
@@ -227,7 +232,7 @@ def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dic
     for d, by_variant in lines.items():
         for s in sorted({scale.get(v, 1.0) for v in by_variant if not v.startswith("oracle")}) or [1.0]:
             shown = [v for v in by_variant if v.startswith("oracle") or scale.get(v, 1.0) == s]
-            panels[d, s] = {v: by_variant[v] for v in sorted(shown, key=lambda v: not v.startswith("none"))}
+            panels[d, s] = {v: by_variant[v] for v in sorted(shown, key=lambda v: not is_floor(v))}
     columns = min(2, len(panels))
     grid_rows = -(-len(panels) // columns)
     fig, axes = plt.subplots(grid_rows, columns, figsize=(7.5 * columns, 4.5 * grid_rows), squeeze=False)
@@ -241,7 +246,7 @@ def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dic
         panel = d if reward_scale == 1 else f"{d} x{reward_scale:g}"
         for v, points in by_variant.items():
             n, mean, low, high = (np.array(column) for column in zip(*points))
-            floor, ceiling = v == "none" or v.startswith("none_"), v.startswith("oracle")
+            floor, ceiling = is_floor(v), v.startswith("oracle")
             if v not in colour:
                 colour[v] = "black" if floor else next(colours)
             other = ceiling and scale.get(v, 1.0) != reward_scale  # an oracle drawn beside another scale
