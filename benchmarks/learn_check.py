@@ -3,7 +3,8 @@
 `make learn-check` (run by hand, not a test; 25-35 min per run on one core). Every combination trains through
 the real CLI into <out>/<objective>_<behavior>_<background>_s<seed>; with --parallel up to --jobs runs (default:
 one per core) train at once, each logging to <run>.log, with --threads torch threads each (default: the caller's
-OMP_NUM_THREADS, else cores / --jobs; two checks side by side each need --threads 1). A random policy is scored once per
+OMP_NUM_THREADS, else cores / --jobs; two checks side by side each need --threads 1, and may share --out: a run one
+of them trains, the other waits for). A random policy is scored once per
 task and background on the runs' eval env (>= --random-episodes episodes) and cached with its episode count
 and 95% interval in results/random_baseline.json. Each run's last checkpoint is then replayed on 8 fresh
 episodes per evaluation policy (btrl-eval's `evaluate_run`, eval seed 20000). Prints, per objective, behaviour,
@@ -29,6 +30,7 @@ Exit status 1 if any seed misses the goal.
 from __future__ import annotations
 
 import argparse
+import fcntl
 import itertools
 import json
 import os
@@ -38,6 +40,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Mapping
+from typing import IO
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -106,6 +109,23 @@ def run_status(run_dir: Path) -> str:
     return "finished" if checkpoint["counters"]["env_step"] >= run_config(run_dir).trainer.steps else "started"
 
 
+def claim(run: Run) -> IO | None:
+    """Hold <out>/<run>.lock for as long as this check trains the run; None if another check holds it.
+
+    Two checks may share an out folder (each with its own objectives, one per core). Without the lock, one that
+    reaches a run the other is training would resume it too, or remove its directory as 'new' before its first
+    checkpoint. The lock is an flock: it goes when its holder's process ends, a killed one included.
+    """
+    run.out.mkdir(parents=True, exist_ok=True)
+    handle = open(run.out / f"{run.name}.lock", "a")  # noqa: SIM115 (held until the run ends)
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        return None
+    return handle
+
+
 def run_env(args: argparse.Namespace, environ: Mapping[str, str], jobs: int) -> dict[str, str]:
     """The environment of each run: this checkout's `src` first on PYTHONPATH, MUJOCO_GL, and with --parallel
     the torch threads per run.
@@ -127,18 +147,27 @@ def train(runs: list[Run], args: argparse.Namespace) -> dict[Path, float]:
     One after another with every core, or with --parallel up to `args.jobs` at once, `run_threads` threads each.
     With --resume a run that has a checkpoint continues from it and a finished one is kept as it is (a
     learn check outlasts a session: 6 runs of `cpu_best` are about 5 h on 2 cores); their seconds are then what
-    their metrics span, the earlier part included.
+    their metrics span, the earlier part included. A run another check is training (`claim`) waits at the back of
+    the queue until that check lets it go, and is then kept, resumed or started by its status then.
     """
     jobs = max(1, min(args.jobs, len(runs))) if args.parallel else 1
     env = run_env(args, os.environ, jobs)
     if args.parallel:
         print(f"{len(runs)} run(s), up to {jobs} at once, {env['OMP_NUM_THREADS']} torch thread(s) each", flush=True)
-    queue, running, seconds = list(runs), {}, {}
+    queue, running, seconds, waiting = list(runs), {}, {}, set()
     while queue or running:
-        while queue and len(running) < jobs:
-            run = queue.pop(0)
-            status = run_status(run.dir) if args.resume else "new"
+        for run in list(queue):
+            if len(running) >= jobs:
+                break
+            if (lock := claim(run)) is None:
+                if run not in waiting:
+                    print(f"waiting: {run.name} trains in another learn check", flush=True)
+                    waiting.add(run)
+                continue
+            queue.remove(run)
+            status = run_status(run.dir) if args.resume or run in waiting else "new"
             if status == "finished":
+                lock.close()
                 print(f"kept: {run.name}, finished before", flush=True)
                 seconds[run.dir] = run_seconds(run.dir)
                 continue
@@ -149,12 +178,13 @@ def train(runs: list[Run], args: argparse.Namespace) -> dict[Path, float]:
             mode = "a" if status == "started" else "w"  # a resumed run's log goes on after its first part
             log = open(run.out / f"{run.name}.log", mode) if args.parallel else None  # noqa: SIM115
             proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT if log else None)
-            running[run] = (proc, time.perf_counter(), log, status)
-        time.sleep(1.0 if args.parallel else 0.0)
-        for run, (proc, start, log, status) in list(running.items()):
+            running[run] = (proc, time.perf_counter(), log, status, lock)
+        time.sleep(1.0 if args.parallel or not running else 0.0)  # not running: every queued run is waiting
+        for run, (proc, start, log, status, lock) in list(running.items()):
             if (code := proc.wait() if not args.parallel else proc.poll()) is None:
                 continue
             del running[run]
+            lock.close()
             if log:
                 log.close()
             if code != 0:

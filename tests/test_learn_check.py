@@ -190,6 +190,42 @@ def test_resume_continues_started_runs_keeps_finished_ones_and_starts_the_rest(t
         started.command(args)
 
 
+@pytest.mark.parametrize("parallel", [False, True])
+def test_a_run_another_check_trains_waits_for_it_and_is_then_kept(tmp_path, monkeypatch, parallel):
+    # Two checks share an out folder: this one must neither resume the other's run nor remove its directory.
+    import fcntl
+
+    args = learn_check.parse_args(["--objectives", "none", "btrl", "--out", str(tmp_path), "--steps", "400"]
+                                  + (["--parallel", "--jobs", "2", "--threads", "1"] if parallel else []))
+    theirs, ours = learn_check.plan(args, tmp_path)
+    _fake_run(theirs.dir, 400, None, minutes=1.0)  # the other check's run, before its first checkpoint
+    other_check = open(tmp_path / f"{theirs.name}.lock", "a")
+    fcntl.flock(other_check, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    launched, held = [], []
+
+    class FakeProcess:  # our run; while it trains, the other check finishes its run and lets it go
+        def __init__(self, command, **kwargs):
+            launched.append(command)
+            held.append(learn_check.claim(ours) is None)  # this check holds our run's lock meanwhile
+            (theirs.dir / "checkpoints").mkdir()
+            torch.save({"agent": {}, "optimizers": {}, "counters": {"env_step": 400}, "rng": {}},
+                       theirs.dir / "checkpoints" / "latest.pt")
+            other_check.close()
+
+        def wait(self):
+            return 0
+
+        poll = wait
+
+    monkeypatch.setattr(learn_check.subprocess, "Popen", FakeProcess)
+    seconds = learn_check.train([theirs, ours], args)
+    assert [c[-1] for c in launched] == ["trainer.steps=400"] and f"hydra.run.dir={ours.dir}" in launched[0]
+    assert held == [True]
+    assert (theirs.dir / "checkpoints" / "latest.pt").exists()  # kept, although this check had no --resume
+    assert seconds[theirs.dir] == 60.0 and set(seconds) == {theirs.dir, ours.dir}
+    assert learn_check.claim(theirs) is not None and learn_check.claim(ours) is not None  # both let go
+
+
 def test_threads_per_run_keep_the_callers_setting(monkeypatch):
     monkeypatch.setattr(learn_check.os, "cpu_count", lambda: 8)
     args = learn_check.parse_args(["--parallel", "--jobs", "2"])
