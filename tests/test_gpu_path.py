@@ -188,6 +188,7 @@ def _checkpointing_trainer(device: str) -> Trainer:
     trainer = _trainer()
     trainer.device = torch.device(device)
     trainer.collector = types.SimpleNamespace(rng=np.random.default_rng(0), noise=None)
+    trainer.replay.sampling_state, trainer.replay.next_index = np.random.default_rng(0).bit_generator.state, 0
     return trainer
 
 

@@ -67,14 +67,14 @@ def test_sigkill_then_resume_loses_nothing(tmp_path):
     run_dir = tmp_path / "run"
     proc = start("trainer.steps=2000", f"hydra.run.dir={run_dir}")
     latest = run_dir / "checkpoints" / "latest.pt"
-    try:  # kill after the first checkpoint (step 200) and one more finished episode (step 300)
-        wait_for(lambda: latest.exists() and len(episode_files(run_dir)) >= 3, proc)
+    try:  # kill between checkpoints (every 200 env steps, 2 episodes): after an odd number of episodes
+        wait_for(lambda: latest.exists() and len(episode_files(run_dir)) % 2 == 1, proc)
     finally:
         proc.kill()
         proc.communicate()
-    on_disk = len(episode_files(run_dir))
+    on_disk = episode_files(run_dir)
     saved = counters(run_dir)
-    assert saved["env_step"] % 200 == 0 and saved["env_step"] < on_disk * 100 + 100
+    assert saved["env_step"] % 200 == 0 and saved["episodes"] == len(on_disk) - 1
     target = saved["env_step"] + 200
     # Steps and log interval may change on resume.
     train("experiment=smoke", f"resume={run_dir}", f"trainer.steps={target}", "trainer.log_every=1")
@@ -82,11 +82,44 @@ def test_sigkill_then_resume_loses_nothing(tmp_path):
     assert final["env_step"] == target
     assert final["update_step"] == target // 50  # 2 updates per 100 env steps, as if never killed
     assert final["episodes"] == target // 100
-    # Episodes finished after the checkpoint stay on disk and were reloaded (replay/frames counts them).
-    assert len(episode_files(run_dir)) == on_disk + 2
+    # The episode finished after the checkpoint is set aside, kept and not trained on: the resumed run collects
+    # that stretch again, so the replay holds what an unbroken run's would (replay/frames counts the cache).
+    assert len(episode_files(run_dir)) == final["episodes"]
+    aside = sorted((run_dir / "episodes" / f"after_step_{saved['env_step']}").glob("*.npz"))
+    assert [p.name for p in aside] == [on_disk[-1].name]
     first_after = [m for m in read_metrics(run_dir) if "train/return" in m and m["step"] > saved["env_step"]][0]
-    assert first_after["replay/frames"] == (on_disk + 1) * 51
+    assert first_after["replay/frames"] == (saved["episodes"] + 1) * 51
+    assert "1 episode(s) finished after the checkpoint" in (run_dir / "train.log").read_text()
     assert_no_duplicate_steps(run_dir)
+
+
+def test_a_resumed_replay_samples_on_from_the_checkpoint_and_sets_later_episodes_aside(tmp_path):
+    """The replay's sampling stream is in the checkpoint: a resumed run draws the batches the run would have."""
+    cfg = check_overrides(["experiment=smoke", "trainer.steps=200", "callbacks.evaluate=null"])
+
+    def fit(cfg):
+        trainer, agent, train_env, eval_env, replay, loggers, checkpoint = build(cfg, tmp_path)
+        try:
+            trainer.fit(agent, train_env, eval_env, replay, loggers, tmp_path, action_repeat=2, checkpoint=checkpoint)
+        finally:
+            loggers.close()
+            train_env.close()
+            eval_env.close()
+        return replay
+
+    whole = fit(cfg)
+    assert counters(tmp_path)["update_step"] == 4 and whole.total_episodes == 2
+    # An episode finished after the checkpoint (a copy under the next index), as a kill between checkpoints leaves.
+    first = episode_files(tmp_path)[0]
+    later = first.with_name(re.sub(r"-000000-", "-000002-", first.name))
+    shutil.copy(first, later)
+    cfg.resume = str(tmp_path)
+    resumed = fit(cfg)  # at its last step already: it only restores the checkpoint
+    assert resumed.total_episodes == 2 and resumed.next_index == 2
+    assert [p.name for p in (tmp_path / "episodes" / "after_step_200").iterdir()] == [later.name]
+    for _ in range(3):
+        expected, got = whole.sample(4, 8), resumed.sample(4, 8)
+        assert all(np.array_equal(expected[k], got[k]) for k in expected)
 
 
 @pytest.mark.slow

@@ -67,6 +67,18 @@ def _job_label(cfg: DictConfig) -> str | None:
     return f"job {hydra_cfg.job.num}: {hydra_cfg.runtime.choices.get('objective')} {cfg.task.name} s{cfg.seed}"
 
 
+def _set_aside_later_episodes(replay, checkpoint: dict) -> None:
+    """Move the episodes finished after the checkpoint out of the replay: the resumed run collects those env
+    steps again, and training on both would give it more data than its env-step count says."""
+    # Older checkpoints do not store the file index: their episode count is it, unless a resume once started over.
+    first = checkpoint.get("replay", {}).get("next_index", checkpoint["counters"]["episodes"])
+    step = checkpoint["counters"]["env_step"]
+    moved = replay.set_aside(first, f"after_step_{step}")
+    if moved:
+        log.info(f"resume: {len(moved)} episode(s) finished after the checkpoint at env step {step} set aside in "
+                 f"{moved[0].parent} (kept, not trained on)")
+
+
 def build(cfg: DictConfig, run_dir: Path, label: str | None = None):
     """Environments, agent, replay, trainer and loggers for `cfg`; nothing has stepped yet."""
     from btrl.callbacks import load_checkpoint
@@ -91,8 +103,10 @@ def build(cfg: DictConfig, run_dir: Path, label: str | None = None):
         action_dim = int(train_env.single_action_space.shape[0])
         agent = build_agent(cfg, action_dim, instantiate=_instantiate)
         replay = EpisodeReplay(run_dir / "episodes", capacity_frames=cfg.replay.capacity_frames, seed=cfg.seed)
-        replay.load()
         checkpoint = load_checkpoint(run_dir) if cfg.resume else None
+        if checkpoint:
+            _set_aside_later_episodes(replay, checkpoint)
+        replay.load()
         # Without a readable checkpoint a resume starts over on the reloaded episodes: old metrics are dropped.
         resume_step = checkpoint["counters"]["env_step"] if checkpoint else (0 if cfg.resume else None)
         loggers = Loggers([TensorBoardLogger(run_dir / "tb", resume_step),

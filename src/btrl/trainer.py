@@ -416,6 +416,9 @@ class Trainer:
                     # The training device's generator only: a checkpoint of a 2-GPU machine resumes on 1 GPU.
                     "cuda": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
                     "noise": None if self.collector.noise is None else self.collector.noise.state_dict()},
+            # Where the replay's sampling stream is, and the episode files this state has seen (later ones are
+            # set aside on resume: btrl.train.build).
+            "replay": {"sampling": self.replay.sampling_state, "next_index": self.replay.next_index},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -432,6 +435,8 @@ class Trainer:
         np.random.set_state(rng["numpy"])
         torch.set_rng_state(rng["torch"])
         self.collector.rng.bit_generator.state = rng["action"]
+        if "replay" in state:  # older checkpoints: the replay samples from its seed again
+            self.replay.sampling_state = state["replay"]["sampling"]
         if rng.get("noise") is not None and self.collector.noise is not None:
             self.collector.noise.load_state_dict(rng["noise"])
         cuda_state = rng.get("cuda")

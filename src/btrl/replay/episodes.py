@@ -16,7 +16,8 @@ and, where the env gives them (optional: older episode files without them load a
 
 Files are named `<UTC timestamp>-<index:06d>-<L>.npz`, so their names sort by age and a folder can be
 scanned (lengths included) without opening the files. The files are the source of truth: the RAM cache
-only keeps the newest `capacity_frames` frames, and a resumed run calls `load()` to refill it.
+only keeps the newest `capacity_frames` frames, and a resumed run calls `load()` to refill it (after
+`set_aside()` has moved the episodes finished after its checkpoint into a subfolder).
 """
 
 from __future__ import annotations
@@ -134,11 +135,7 @@ class EpisodeReplay:
         self._episodes: list[dict[str, np.ndarray]] = []  # oldest first
         self._lengths: list[int] = []
         self._num_frames = 0
-        files = self._episode_files()
-        # Counters over the folder, so a new instance on an old folder continues its numbering.
-        self._next_index = 1 + max((self._index_of(p) for p in files), default=-1)
-        self.total_episodes = len(files)
-        self.total_frames = sum(self._length_of(p) or 0 for p in files)
+        self._count_files()
 
     # ----------------------------------------------------------------------------------------------- state
     @property
@@ -186,6 +183,30 @@ class EpisodeReplay:
         self._append(ep)
         self._evict()
         return path
+
+    def set_aside(self, first_index: int, folder: str) -> list[Path]:
+        """Move the episode files numbered `first_index` or later into the subfolder `folder`; returns their paths.
+
+        A resumed run calls it with the checkpoint's episode count before `load`: episodes finished after the
+        checkpoint would otherwise be trained on beside the ones the run collects again for the same env steps.
+        The files are kept (never loaded again), and numbering continues from `first_index`.
+        """
+        later = [p for p in self._episode_files() if self._index_of(p) >= first_index]
+        if not later:
+            return []
+        target = self.directory / folder
+        target.mkdir(parents=True, exist_ok=True)
+        moved = []
+        for path in later:
+            moved.append(target / path.name)
+            path.replace(moved[-1])
+        self._count_files()
+        return moved
+
+    @property
+    def next_index(self) -> int:
+        """The index the next added episode's file gets (saved with a checkpoint: what `set_aside` keeps)."""
+        return self._next_index
 
     # ------------------------------------------------------------------------------------------- reading
     def load(self, select: Callable[[int], bool] | None = None) -> int:
@@ -294,6 +315,13 @@ class EpisodeReplay:
             if ep[key].shape[1:] != ref[key].shape[1:]:
                 raise ValueError(f"{key} shape per step {ep[key].shape[1:]} differs from the cached "
                                  f"episodes' {ref[key].shape[1:]}")
+
+    def _count_files(self) -> None:
+        # Counters over the folder, so a new instance on an old folder continues its numbering.
+        files = self._episode_files()
+        self._next_index = 1 + max((self._index_of(p) for p in files), default=-1)
+        self.total_episodes = len(files)
+        self.total_frames = sum(self._length_of(p) or 0 for p in files)
 
     def _episode_files(self) -> list[Path]:
         """Episode files, oldest first (names sort by age; temporary and hidden files excluded)."""
