@@ -101,6 +101,7 @@ def test_a_checkpoint_carries_the_noise_so_a_resumed_run_draws_the_same():
     trainer.optimizers = trainer.agent.configure_optimizers()
     noise = ColoredNoise(num_envs=1, dim=2 * A, beta=1.0, length=16, seed=0)
     trainer.collector = types.SimpleNamespace(rng=np.random.default_rng(0), noise=noise)
+    trainer.replay = types.SimpleNamespace(sampling_state=np.random.default_rng(0).bit_generator.state, next_index=0)
     for _ in range(5):
         noise.sample()
     state = trainer.state_dict()

@@ -93,7 +93,7 @@ def test_sigkill_then_resume_loses_nothing(tmp_path):
     assert_no_duplicate_steps(run_dir)
 
 
-def test_a_resumed_replay_samples_on_from_the_checkpoint_and_sets_later_episodes_aside(tmp_path):
+def test_a_resumed_run_samples_on_sets_later_episodes_aside_and_resets_its_envs_anew(tmp_path):
     """The replay's sampling stream is in the checkpoint: a resumed run draws the batches the run would have."""
     cfg = check_overrides(["experiment=smoke", "trainer.steps=200", "callbacks.evaluate=null"])
 
@@ -120,6 +120,11 @@ def test_a_resumed_replay_samples_on_from_the_checkpoint_and_sets_later_episodes
     for _ in range(3):
         expected, got = whole.sample(4, 8), resumed.sample(4, 8)
         assert all(np.array_equal(expected[k], got[k]) for k in expected)
+    # On to step 300: the resumed envs reset from a seed of their own, so its episode does not repeat the first.
+    cfg.trainer.steps = 300
+    fit(cfg)
+    starts = [np.load(path)["state"][0] for path in episode_files(tmp_path)]
+    assert len(starts) == 3 and not np.allclose(starts[2], starts[0]) and not np.allclose(starts[1], starts[0])
 
 
 @pytest.mark.slow

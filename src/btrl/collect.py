@@ -61,7 +61,9 @@ class Collector:
     """Steps a vector env with batched `agent.act` (or random actions) and assembles finished episodes."""
 
     def __init__(self, envs: gymnasium.vector.VectorEnv, agent: torch.nn.Module, device: torch.device | str = "cpu",
-                 seed: int | None = None) -> None:
+                 seed: int | None = None, reset_seed: int | None = None) -> None:
+        """seed: random actions, noise and the envs' first reset; reset_seed: that reset's instead (a resumed run
+        gives its own, so its episodes do not repeat the run's first initial states and background draws)."""
         self.envs, self.agent, self.device = envs, agent, torch.device(device)
         self.num_envs = envs.num_envs
         space = envs.single_action_space
@@ -72,7 +74,7 @@ class Collector:
         color = float(getattr(agent, "noise_color", 0.0))
         self.noise = (ColoredNoise(self.num_envs, 2 * self.action_dim, color, seed=None if seed is None else seed + 1)
                       if color > 0 else None)
-        obs, info = envs.reset(seed=seed)  # (N, H, W, 3)
+        obs, info = envs.reset(seed=seed if reset_seed is None else reset_seed)  # (N, H, W, 3)
         self._obs = obs
         self._episodes = [self._new_episode(o, _extras(info, i)) for i, o in enumerate(obs)]
         self._state = agent.initial_state(self.num_envs, self.device)

@@ -154,7 +154,10 @@ class Trainer:
         self.action_repeat = action_repeat
         # Env frames per collection step: schedules test "crossed a multiple of N" against this.
         self.frames_per_step = action_repeat * train_envs.num_envs
-        self.collector = Collector(train_envs, self.agent, self.device, seed=self._seed)
+        # A resumed run's envs reset from a seed of its own (the run's and its episode count), not the run's first.
+        reset_seed = None if checkpoint is None else int(
+            np.random.SeedSequence([self._seed, checkpoint["counters"]["episodes"]]).generate_state(1)[0])
+        self.collector = Collector(train_envs, self.agent, self.device, seed=self._seed, reset_seed=reset_seed)
         self.optimizers = agent.configure_optimizers()
         if checkpoint is not None:
             self.load_state_dict(checkpoint)
