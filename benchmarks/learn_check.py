@@ -7,7 +7,8 @@ OMP_NUM_THREADS, else cores / --jobs; two checks side by side each need --thread
 of them trains, the other waits for). A random policy is scored once per
 task and background on the runs' eval env (>= --random-episodes episodes) and cached with its episode count
 and 95% interval in results/random_baseline.json. Each run's last checkpoint is then replayed on 8 fresh
-episodes per evaluation policy (btrl-eval's `evaluate_run`, eval seed 20000). Prints, per objective, behaviour,
+episodes per evaluation policy (btrl-eval's `evaluate_run`, eval seed 20000; the held-out videos, and with
+--fresh-splits eval train the training videos too). Prints, per objective, behaviour,
 background and evaluation policy: the per-seed finals (mean of the last 2 evaluations), their mean, IQM and 95%
 bootstrap intervals over seeds, each against random (goal: every seed >= 3x random), the share of evaluations on
 the 70-77 plateau of a constant saturated action, and each seed's fresh-episode return. Writes, in the results'
@@ -357,24 +358,28 @@ def result_runs(runs: list[Run], row: str, seconds: dict[Path, float]) -> list[d
     return out
 
 
-def fresh_evaluations(runs: list[Run], result_rows: list[dict], episodes: int, seed: int) -> list[dict]:
+def fresh_evaluations(runs: list[Run], result_rows: list[dict], episodes: int, seed: int,
+                      splits: tuple[str, ...] = ("eval",)) -> list[dict]:
     """Each run's last checkpoint replayed by btrl-eval on `episodes` fresh episodes (eval seed `seed`, not the
-    training-time evaluations'), once per evaluation policy: rows of results/checkpoint_evals.json.
+    training-time evaluations'), once per evaluation policy and video split: rows of results/checkpoint_evals.json.
 
     Four evaluation episodes (the final's two evaluations of two) are too few to carry a claim; these are the
-    numbers a seed is judged by in the docs.
+    numbers a seed is judged by in the docs. `splits`: "eval" the held-out videos (the evaluations'), "train" the
+    training videos, which tells a policy that fails on new footage from one that fails on any.
     """
     from btrl.evaluate import evaluate_run
 
     out = []
     for run in runs:
+        name = str(run.dir.relative_to(ROOT) if run.dir.is_relative_to(ROOT) else run.dir)
         for policy in sorted({r["policy"] for r in result_rows if r["seed"] == run.seed and r["objective"] ==
                               run.objective and r["behavior"] == run.behavior and r["background"] == run.background}):
-            result = evaluate_run(run.dir, episodes=episodes, seed=seed, video=False,
-                                  policy=None if run.behavior == "dreamer_v1" else policy)
-            out.append({"row": result_rows[0]["row"], "run": str(run.dir.relative_to(ROOT) if run.dir.is_relative_to(
-                ROOT) else run.dir), "seed": run.seed, "policy": policy, "env_step": int(result["env_step"]),
-                "eval_seed": seed, "episodes": episodes, "returns": [round(float(x), 2) for x in result["returns"]]})
+            for split in splits:
+                result = evaluate_run(run.dir, episodes=episodes, split=split, seed=seed, video=False,
+                                      policy=None if run.behavior == "dreamer_v1" else policy)
+                out.append({"row": result_rows[0]["row"], "run": name, "seed": run.seed, "policy": policy,
+                            "split": split, "env_step": int(result["env_step"]), "eval_seed": seed,
+                            "episodes": episodes, "returns": [round(float(x), 2) for x in result["returns"]]})
     return out
 
 
@@ -401,7 +406,8 @@ def print_summary(rows: list[dict], random: dict[str, dict], fresh: list[dict]) 
             if run is not None and r["policy"] == policy and Path(r["run"]).name.endswith(
                     f"{objective}_{behavior}_{background}_s{r['seed']}"):
                 returns = np.asarray(r["returns"])
-                print(f"{'':41s} seed {r['seed']}: {r['episodes']} fresh episodes at {r['env_step'] // 1000}k: "
+                videos = "" if r.get("split", "eval") == "eval" else " on the training videos"
+                print(f"{'':41s} seed {r['seed']}: {r['episodes']} fresh episodes{videos} at {r['env_step'] // 1000}k: "
                       f"{returns.mean():.1f} ± {returns.std():.1f} ({'>=' if returns.mean() >= goal else '<'} goal)")
 
 
@@ -437,6 +443,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--fresh-episodes", type=int, default=8, metavar="N",
                         help="replay each run's last checkpoint on N fresh episodes per policy (0: skip)")
     parser.add_argument("--fresh-seed", type=int, default=FRESH_SEED, help="eval seed of those episodes")
+    parser.add_argument("--fresh-splits", nargs="+", choices=("eval", "train"), default=["eval"], metavar="SPLIT",
+                        help="videos of those episodes: eval (held out, the default) and/or train (the training "
+                             "videos: does a policy fail on new footage only?)")
     parser.add_argument("--random-episodes", type=int, default=100,
                         help="random-policy episodes per background (cached; rescored only if the cache has fewer)")
     parser.add_argument("--random-cache", type=Path, default=None, help="default: <results>/random_baseline.json")
@@ -509,7 +518,8 @@ def main(argv: list[str] | None = None) -> int:
 
     row = args.row or args.reproduce or out.name
     rows = result_runs(runs, row, seconds)
-    fresh = fresh_evaluations(runs, rows, args.fresh_episodes, args.fresh_seed) if args.fresh_episodes else []
+    fresh = (fresh_evaluations(runs, rows, args.fresh_episodes, args.fresh_seed, tuple(args.fresh_splits))
+             if args.fresh_episodes else [])
     print_summary(rows, random, fresh)
     meta = {"label": args.label or f"`experiment={args.experiment}`" + "".join(f" `{e}`" for e in args.extra),
             "experiment": args.experiment, "extra": args.extra, "steps": args.steps, "cpu": cpu_name(),
@@ -541,7 +551,7 @@ def main(argv: list[str] | None = None) -> int:
         key = RESULT_KEY
         results.merge_rows("learn_check", rows, key=key, directory=args.results, list_key="runs")
         results.merge_rows("checkpoint_evals", fresh, key=lambda r: (r["row"], r["seed"], r["policy"], r["run"],
-                                                                      r["eval_seed"]),
+                                                                      r["eval_seed"], r.get("split", "eval")),
                            directory=args.results, header={"schema": "results/README.md#checkpoint_evalsjson"})
         print(f"merged row {row!r} into {args.results / 'learn_check.json'} and checkpoint_evals.json")
     passed = all(learncheck.final(r["evals"]) >= GOAL * random[r["background"]]["mean"] for r in rows)

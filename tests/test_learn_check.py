@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from btrl.analysis import report
 from cli import cli_env, python, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -124,14 +125,23 @@ def test_dry_run_merges_a_row_into_the_results_and_reproduces_it(tmp_path):
         "finished", "finished"]
     assert (out / "learn_check.png").stat().st_size and (out / "learn_check_finals.png").stat().st_size
     assert json.loads((results / "random_baseline.json").read_text())  # the baseline cached beside them
-    # --no-train scores the same runs again; merging twice replaces rather than duplicates.
-    again = python(*command, "--no-train")
+    # --no-train scores the same runs again; merging twice replaces rather than duplicates. With the training
+    # videos too: on clean frames (no videos) the two splits play the same episodes.
+    again = python(*command, "--no-train", "--fresh-splits", "eval", "train")
     assert again.returncode == proc.returncode, again.stderr[-3000:]
+    assert "2 fresh episodes on the training videos at" in again.stdout
+    by_split = {(r["run"], r.get("split", "eval")): r["returns"]
+                for r in json.loads((results / "checkpoint_evals.json").read_text())["rows"]}
+    assert sorted(split for _, split in by_split) == ["eval", "eval", "train", "train"]
+    assert all(by_split[(run, "train")] == by_split[(run, "eval")] for run, _ in by_split)
+    table = report.table_checkpoint_evals(report.Results(results), "smoke_row").splitlines()
+    assert "| videos |" in table[0] and [line.split(" | ")[3] for line in table[2:]] == [
+        "held-out", "training", "held-out", "training"]
     def timeless(runs):  # --no-train reads a run's minutes from its metrics, not the subprocess's wall clock
         return [{k: v for k, v in r.items() if k != "train_minutes"} for r in runs]
 
     assert timeless(json.loads((results / "learn_check.json").read_text())["runs"]) == timeless(merged["runs"])
-    assert len(json.loads((results / "checkpoint_evals.json").read_text())["rows"]) == 2
+    assert len(json.loads((results / "checkpoint_evals.json").read_text())["rows"]) == 4
     # --reproduce takes the row's experiment, overrides, objectives, behaviours, backgrounds and seeds.
     args = learn_check.parse_args(["--reproduce", "smoke_row", "--results", str(results), "--steps", "400"])
     assert (args.experiment, args.extra, args.objectives, args.behaviors, args.background, args.seeds) == (

@@ -230,15 +230,21 @@ def table_checkpoint_evals(res: Results, rows: str = "") -> str:
     data = res["checkpoint_evals"]
     names = _split(rows) or list(dict.fromkeys(r["row"] for r in data["rows"]))
     goal = learncheck.GOAL * res.random_mean("none")
-    lines = ["| setting | seed | policy | env step | episodes (eval seed) | return, mean ± std | ≥ goal |",
-             "|---|---|---|---|---|---|---|"]
+    chosen = [r for r in data["rows"] if r["row"] in names]
+    # Which videos, only where some run was also replayed on its training videos (the held-out ones otherwise).
+    splits = any(r.get("split", "eval") != "eval" for r in chosen)
+    lines = ["| setting | seed | policy | " + ("videos | " if splits else "") + "env step | episodes (eval seed) "
+             "| return, mean ± std | ≥ goal |", "|---|---|---|---|---|---|---|" + ("---|" if splits else "")]
     labels = res["learn_check"]["rows"]
     for name in names:
-        for r in sorted((r for r in data["rows"] if r["row"] == name), key=lambda r: (r["seed"], r["policy"])):
+        for r in sorted((r for r in chosen if r["row"] == name),
+                        key=lambda r: (r["seed"], r["policy"], r["run"], r.get("split", "eval") != "eval")):
             returns = np.asarray(r["returns"], float)
-            lines.append(f"| {_row_label(labels[name], name)} | {r['seed']} | {r['policy']} | {r['env_step'] // 1000}k "
-                         f"| {len(returns)} ({r['eval_seed']}) | {_fmt(returns.mean())} ± {_fmt(returns.std())} "
-                         f"| {'yes' if returns.mean() >= goal else 'no'} |")
+            videos = ("held-out | " if r.get("split", "eval") == "eval" else "training | ") if splits else ""
+            passed = "yes" if returns.mean() >= goal else "no"
+            lines.append(f"| {_row_label(labels[name], name)} | {r['seed']} | {r['policy']} | {videos}"
+                         f"{r['env_step'] // 1000}k | {len(returns)} ({r['eval_seed']}) "
+                         f"| {_fmt(returns.mean())} ± {_fmt(returns.std())} | {passed} |")
     return "\n".join(lines)
 
 
