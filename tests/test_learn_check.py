@@ -135,8 +135,10 @@ def test_dry_run_merges_a_row_into_the_results_and_reproduces_it(tmp_path):
     assert sorted(split for _, split in by_split) == ["eval", "eval", "train", "train"]
     assert all(by_split[(run, "train")] == by_split[(run, "eval")] for run, _ in by_split)
     table = report.table_checkpoint_evals(report.Results(results), "smoke_row").splitlines()
-    assert "| videos |" in table[0] and [line.split(" | ")[3] for line in table[2:]] == [
-        "held-out", "training", "held-out", "training"]
+    assert "| run | seed | policy | videos |" in table[0]  # two runs of seed 0: each named
+    assert [tuple(line.split(" | ")[1:5:3]) for line in table[2:]] == [
+        ("`dreamer_dreamer_v1_none_s0`", "held-out"), ("`dreamer_dreamer_v1_none_s0`", "training"),
+        ("`dreamer_dreamer_v3_none_s0`", "held-out"), ("`dreamer_dreamer_v3_none_s0`", "training")]
     def timeless(runs):  # --no-train reads a run's minutes from its metrics, not the subprocess's wall clock
         return [{k: v for k, v in r.items() if k != "train_minutes"} for r in runs]
 

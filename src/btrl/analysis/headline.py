@@ -116,7 +116,9 @@ def table_headline(res) -> str:
         ("… on natural cartpole?",
          f"`none` × 100 reward {lc('none_r100_natural', 'none', 'dreamer_v1', 'mean')}; `btrl_r2` × 100 "
          f"{lc('btrl_r2_r100_natural', 'btrl_r2', 'dreamer_v1', 'mean')}; Dreamer "
-         f"{lc('natural_v1', 'dreamer', 'dreamer_v1', 'mean')}", "learning_natural.md"),
+         f"{lc('natural_v1', 'dreamer', 'dreamer_v1', 'mean')}; under `cpu_best`, × 100: `btrl` "
+         f"{lc('btrl_vs_none_r100_natural', 'btrl', 'dreamer_v3', 'sample')}, `none` "
+         f"{lc('btrl_vs_none_r100_natural', 'none', 'dreamer_v3', 'sample')}", "learning_natural.md"),
         ("Does a latent read natural cartpole's state (probe R², 2000 updates)?",
          f"best unsupervised `none_r100` {r2('none_r100', 2000)}; state-supervised ceiling "
          f"{r2('oracle_w10', 2000)}; the last 50 actions alone, no pixels, "

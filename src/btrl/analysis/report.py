@@ -170,15 +170,17 @@ def table_learn_check_seeds(res: Results, rows: str = "", policy: str = "", seed
     return "\n".join(lines)
 
 
-def table_learn_check_improvement(res: Results, rows: str = "", policy: str = "") -> str:
+def table_learn_check_improvement(res: Results, rows: str = "", policy: str = "", first: str = "") -> str:
     """rliable's probability of improvement between the learn-check groups of `rows` (row × objective × behaviour ×
     background × policy): P(a seed of X ends above a seed of Y) from their finals, with its 95% stratified-bootstrap
-    interval, one line per pair, X the group listed first."""
+    interval, one line per pair, X the group listed first (`first`: the groups of these objectives first)."""
     from btrl.analysis.stats import probability_of_improvement
 
     data = res["learn_check"]
     groups = [(name, key, group) for name in _split(rows) or list(data["rows"])
               for key, group in learncheck.groups_of(_lc_runs(res, name, policy)).items()]
+    leading = _split(first)
+    groups.sort(key=lambda g: leading.index(g[1][0]) if g[1][0] in leading else len(leading))  # stable
     if len(groups) < 2:
         raise ValueError(f"learn_check_improvement needs two groups; rows {rows!r} give {len(groups)}")
 
@@ -231,18 +233,22 @@ def table_checkpoint_evals(res: Results, rows: str = "") -> str:
     names = _split(rows) or list(dict.fromkeys(r["row"] for r in data["rows"]))
     goal = learncheck.GOAL * res.random_mean("none")
     chosen = [r for r in data["rows"] if r["row"] in names]
-    # Which videos, only where some run was also replayed on its training videos (the held-out ones otherwise).
+    # Which videos, only where some run was also replayed on its training videos (the held-out ones otherwise);
+    # which run, only where a row's seed has several (two objectives, say).
     splits = any(r.get("split", "eval") != "eval" for r in chosen)
-    lines = ["| setting | seed | policy | " + ("videos | " if splits else "") + "env step | episodes (eval seed) "
-             "| return, mean ± std | ≥ goal |", "|---|---|---|---|---|---|---|" + ("---|" if splits else "")]
+    runs = len({(r["row"], r["seed"], r["run"]) for r in chosen}) > len({(r["row"], r["seed"]) for r in chosen})
+    lines = ["| setting | " + ("run | " if runs else "") + "seed | policy | " + ("videos | " if splits else "")
+             + "env step | episodes (eval seed) | return, mean ± std | ≥ goal |",
+             "|---|---|---|---|---|---|---|" + ("---|" if splits else "") + ("---|" if runs else "")]
     labels = res["learn_check"]["rows"]
     for name in names:
         for r in sorted((r for r in chosen if r["row"] == name),
-                        key=lambda r: (r["seed"], r["policy"], r["run"], r.get("split", "eval") != "eval")):
+                        key=lambda r: (r["seed"], r["run"], r["policy"], r.get("split", "eval") != "eval")):
             returns = np.asarray(r["returns"], float)
             videos = ("held-out | " if r.get("split", "eval") == "eval" else "training | ") if splits else ""
             passed = "yes" if returns.mean() >= goal else "no"
-            lines.append(f"| {_row_label(labels[name], name)} | {r['seed']} | {r['policy']} | {videos}"
+            run = f"`{Path(r['run']).name}` | " if runs else ""
+            lines.append(f"| {_row_label(labels[name], name)} | {run}{r['seed']} | {r['policy']} | {videos}"
                          f"{r['env_step'] // 1000}k | {len(returns)} ({r['eval_seed']}) "
                          f"| {_fmt(returns.mean())} ± {_fmt(returns.std())} | {passed} |")
     return "\n".join(lines)
