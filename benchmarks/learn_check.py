@@ -406,7 +406,7 @@ def print_summary(rows: list[dict], random: dict[str, dict], fresh: list[dict]) 
             if run is not None and r["policy"] == policy and Path(r["run"]).name.endswith(
                     f"{objective}_{behavior}_{background}_s{r['seed']}"):
                 returns = np.asarray(r["returns"])
-                videos = "" if r.get("split", "eval") == "eval" else " on the training videos"
+                videos = "" if r["split"] == "eval" else " on the training videos"
                 print(f"{'':41s} seed {r['seed']}: {r['episodes']} fresh episodes{videos} at {r['env_step'] // 1000}k: "
                       f"{returns.mean():.1f} ± {returns.std():.1f} ({'>=' if returns.mean() >= goal else '<'} goal)")
 

@@ -227,6 +227,11 @@ def table_learn_check_policies(res: Results, rows: str = "", seeds: str = "") ->
     return "\n".join(lines)
 
 
+def _split_of(row: dict) -> str:
+    """The videos a checkpoint_evals row played: "eval" (held out) or "train"; older rows are all "eval"."""
+    return row.get("split", "eval")
+
+
 def table_checkpoint_evals(res: Results, rows: str = "") -> str:
     """Checkpoints replayed by btrl-eval on fresh episodes: per seed and policy, the mean ± std of the returns."""
     data = res["checkpoint_evals"]
@@ -235,7 +240,7 @@ def table_checkpoint_evals(res: Results, rows: str = "") -> str:
     chosen = [r for r in data["rows"] if r["row"] in names]
     # Which videos, only where some run was also replayed on its training videos (the held-out ones otherwise);
     # which run, only where a row's seed has several (two objectives, say).
-    splits = any(r.get("split", "eval") != "eval" for r in chosen)
+    splits = any(_split_of(r) != "eval" for r in chosen)
     runs = len({(r["row"], r["seed"], r["run"]) for r in chosen}) > len({(r["row"], r["seed"]) for r in chosen})
     lines = ["| setting | " + ("run | " if runs else "") + "seed | policy | " + ("videos | " if splits else "")
              + "env step | episodes (eval seed) | return, mean ± std | ≥ goal |",
@@ -243,9 +248,9 @@ def table_checkpoint_evals(res: Results, rows: str = "") -> str:
     labels = res["learn_check"]["rows"]
     for name in names:
         for r in sorted((r for r in chosen if r["row"] == name),
-                        key=lambda r: (r["seed"], r["run"], r["policy"], r.get("split", "eval") != "eval")):
+                        key=lambda r: (r["seed"], r["run"], r["policy"], _split_of(r) != "eval")):
             returns = np.asarray(r["returns"], float)
-            videos = ("held-out | " if r.get("split", "eval") == "eval" else "training | ") if splits else ""
+            videos = ("held-out | " if _split_of(r) == "eval" else "training | ") if splits else ""
             passed = "yes" if returns.mean() >= goal else "no"
             run = f"`{Path(r['run']).name}` | " if runs else ""
             lines.append(f"| {_row_label(labels[name], name)} | {run}{r['seed']} | {r['policy']} | {videos}"
