@@ -533,6 +533,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--checkpoint-every", type=int, default=250, metavar="N",
                         help="each run saves its state to <cache>/checkpoints/ every N updates, and a run of a call "
                              "made again after a crash or a stop continues from there (default 250; 0: never)")
+    parser.add_argument("--skip-stored", action="store_true",
+                        help="skip the runs whose every probe the --out file already holds (same overrides, run "
+                             "length, update counts and datasets): a grid spread over machines or sessions continues "
+                             "from its committed results")
     parser.add_argument("--quick", action="store_true", help="tiny model and dataset, a few updates (tests)")
     args = parser.parse_args(argv)
     if args.variants is None:
@@ -591,6 +595,7 @@ def policies_by_task(args: argparse.Namespace) -> dict[str, dict]:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     start = time.perf_counter()
+    args.started = time.strftime("%Y-%m-%d %H:%M:%S")  # names this call's entry in meta.runs
     datasets = {(t, b): dataset_dir(args.cache, t, b, args) for t in args.tasks for b in args.backgrounds}
     policies = policies_by_task(args)
     # Per task x background, the probe datasets: (data, folder), the random one first.
@@ -616,46 +621,70 @@ def main(argv: list[str] | None = None) -> None:
                 for b in args.backgrounds for s in args.seeds for label, overrides in variants]
         # Every finished run's rows go to <cache>/<out stem>.partial.jsonl at once: an interrupted benchmark, run again
         # with the same arguments, skips the runs whose every probe it has (same variant, overrides, task, background,
-        # seed, run length, update count, dataset).
+        # seed, run length, update count, dataset). They go to the results file at once too, so what a machine
+        # finished is safe with it; --skip-stored also skips the runs that file holds (another machine's, say).
         partial = args.cache / f"{args.out.stem}.partial.jsonl"
         rows = [json.loads(line) for line in partial.read_text().splitlines()] if partial.exists() else []
-        have = {_probe_key(r) for r in rows}
-        todo = [job for job in jobs if not _job_keys(job) <= have]
+        stored = [r for r in results.load(args.out.stem, args.out.parent).get("rows", [])
+                  if "overrides" in r and "updates" in r] if args.skip_stored and args.out.exists() else []
+        have, have_stored = {_probe_key(r) for r in rows}, {_probe_key(r) for r in stored}
+        todo = [job for job in jobs if not _job_keys(job) <= have | have_stored]
+        from_stored = [job for job in jobs if job not in todo and not _job_keys(job) <= have]
         counts = " ".join(map(str, args.probe_at))
         print(f"{len(jobs)} runs of {args.updates} updates, probed at {counts} on "
-              f"{len(probe_sets[next(iter(probe_sets))])} dataset(s) ({len(jobs) - len(todo)} already in "
-              f"{partial.name})", flush=True)
+              f"{len(probe_sets[next(iter(probe_sets))])} dataset(s) ({len(jobs) - len(todo) - len(from_stored)} "
+              f"already in {partial.name}" + (f", {len(from_stored)} in {args.out.name}" if args.skip_stored else "")
+              + ")", flush=True)
         wanted = set().union(*(_job_keys(job) for job in jobs))
         rows = [r for r in rows if _probe_key(r) in wanted]
+        rows += [r for r in stored if _probe_key(r) in wanted - have]
         if args.report_only:  # what the partial file has, without training the rest
             todo = []
         with partial.open("a") as log:
             for job, job_rows in each(_run_job, todo):
                 log.write("".join(json.dumps(r) + "\n" for r in job_rows))
                 log.flush()
+                store(args, job_rows, call_meta(args, rows + job_rows, start, data_seconds, policies, probe_sets))
                 checkpoint_path(job).unlink(missing_ok=True)  # its rows are safe: a later call skips the run
                 rows += job_rows
     for (task, background), sets in probe_sets.items() if args.controls else ():
         for data, folder in sets:
             rows += control_rows(task, background, Path(folder), args.controls, data)
-    seconds = time.perf_counter() - start
-    meta = {"seconds": seconds, "dataset_seconds": data_seconds, "jobs": args.jobs, "updates": args.updates,
-            "probe_at": args.probe_at, "wm_episodes": args.wm_episodes, "probe_episodes": args.probe_episodes,
-            "episode_length": args.episode_length, "cpu_count": os.cpu_count(),
-            "date": time.strftime("%Y-%m-%d %H:%M"), "variants": sorted({r["variant"] for r in rows}),
-            "controls": list(args.controls), "policies": [_policy_meta(policies[t], probe_sets[t, b][1][1], b)
-                                                          for t, b in probe_sets if t in policies]}
-    # Merged into the study's file: rows of the same variant, task, background, seed, target, update count and
-    # dataset are replaced, every other row stays; each call's settings are listed in meta.runs.
+    meta = call_meta(args, rows, start, data_seconds, policies, probe_sets, finished=True)
+    path = store(args, rows, meta)
+    if not args.report_only:  # every run is in the results file now
+        partial.unlink(missing_ok=True)
+    seconds = meta["seconds"]
+    report(rows, args)
+    print(f"\n{len(rows)} rows in {seconds / 60:.1f} min -> {path}, {args.figure}")
+
+
+def call_meta(args: argparse.Namespace, rows: list[dict], start: float, data_seconds: float, policies: dict,
+              probe_sets: dict, finished: bool = False) -> dict:
+    """This call's entry in the results file's meta.runs: its settings, the variants stored so far, and whether it
+    finished (an entry with finished false is a call that stopped, or is still running, after those runs)."""
+    return {"seconds": time.perf_counter() - start, "dataset_seconds": data_seconds, "jobs": args.jobs,
+            "updates": args.updates, "probe_at": args.probe_at, "wm_episodes": args.wm_episodes,
+            "probe_episodes": args.probe_episodes, "episode_length": args.episode_length,
+            "cpu_count": os.cpu_count(), "date": args.started, "variants": sorted({r["variant"] for r in rows}),
+            "controls": list(args.controls), "finished": finished,
+            "policies": [_policy_meta(policies[t], probe_sets[t, b][1][1], b) for t, b in probe_sets if t in policies]}
+
+
+def store(args: argparse.Namespace, rows: list[dict], meta: dict) -> Path:
+    """Merge `rows` into the results file (rows of the same variant, task, background, seed, target, update count and
+    dataset are replaced, every other row stays) and put this call's `meta` in meta.runs, in place of the entry an
+    earlier store of the same call made."""
     header = {"schema": "results/README.md#representationjson", "meta": {"runs": []}}
     path = results.merge_rows(args.out.stem, rows, key=REPR_KEY, directory=args.out.parent, header=header)
     data = results.load(args.out.stem, args.out.parent)
-    data["meta"].setdefault("runs", []).append(meta)
+    runs = data["meta"].setdefault("runs", [])
+    if runs and runs[-1].get("date") == meta["date"] and runs[-1].get("finished") is False:
+        runs[-1] = meta
+    else:
+        runs.append(meta)
     results.save(args.out.stem, data, args.out.parent)
-    if not args.report_only:  # every run is in the results file now
-        partial.unlink(missing_ok=True)
-    report(rows, args)
-    print(f"\n{len(rows)} rows in {seconds / 60:.1f} min -> {path}, {args.figure}")
+    return path
 
 
 def _policy_meta(policy: dict, folder: str, background: str) -> dict:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,9 @@ import torch
 from cli import python, train
 from btrl.analysis.representation import curves, plot_curves, summarize, table
 from btrl.envs import list_videos, make_env
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_repr as repr_benchmark  # noqa: E402  (the module; bench_repr below runs it)
 
 
 @pytest.fixture(scope="module")
@@ -246,3 +250,48 @@ def test_policy_dataset_is_the_runs_actor_on_clean_frames_recorded_natural(cartp
     finally:
         env.close()
     assert any(differs)  # the actor on the natural frames would have acted otherwise
+
+
+@pytest.mark.slow
+def test_each_finished_run_is_stored_at_once_and_skip_stored_continues_the_grid_on_another_machine(
+        rendered, tmp_path, monkeypatch):
+    shutil.copytree(rendered, tmp_path / "data")
+    out = tmp_path / "repr.json"
+    argv = ["--quick", "--tasks", "cartpole_swingup", "--backgrounds", "builtin", "--variants", "none", "btrl",
+            "--controls", "--jobs", "0", "--cache", str(tmp_path / "data"), "--out", str(out),
+            "--figure", str(tmp_path / "repr.png")]
+    real, calls = repr_benchmark.run_one, []
+
+    def stops_at_the_second_run(job: tuple) -> list[dict]:
+        calls.append(job[0])
+        if len(calls) == 2:
+            raise RuntimeError("the machine went away")
+        return real(job)
+
+    monkeypatch.setattr(repr_benchmark, "run_one", stops_at_the_second_run)
+    with pytest.raises(RuntimeError, match="went away"):
+        repr_benchmark.main(argv)
+    data = json.loads(out.read_text())
+    first = [r for r in data["rows"] if r["variant"] == "none"]
+    assert first and {r["variant"] for r in data["rows"]} == {"none"}  # the first run's rows, before the stop
+    (meta,) = data["meta"]["runs"]
+    assert meta["finished"] is False and meta["variants"] == ["none"]
+
+    # Another machine: only the results file came along (a fresh cache, no partial file, no checkpoints).
+    shutil.rmtree(tmp_path / "data")
+    shutil.copytree(rendered, tmp_path / "data")
+    calls.clear()
+    monkeypatch.setattr(repr_benchmark, "run_one", lambda job: calls.append(job[0]) or real(job))
+    repr_benchmark.main([*argv, "--skip-stored"])
+    assert calls == ["btrl"]  # none's run is not made again
+    data = json.loads(out.read_text())
+    assert {r["variant"] for r in data["rows"]} == {"none", "btrl"}
+    assert [r for r in data["rows"] if r["variant"] == "none"] == first  # the stored rows, not new ones
+    assert [(m["finished"], m["variants"]) for m in data["meta"]["runs"]] == [(False, ["none"]),
+                                                                            (True, ["btrl", "none"])]
+    # Without the flag the results file is not read: the same call trains both again.
+    shutil.rmtree(tmp_path / "data")
+    shutil.copytree(rendered, tmp_path / "data")
+    calls.clear()
+    repr_benchmark.main(argv)
+    assert calls == ["none", "btrl"]
