@@ -60,6 +60,7 @@ import contextlib
 import json
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -610,6 +611,9 @@ def main(argv: list[str] | None = None) -> None:
     # One fresh process per job (a run's memory goes back with it); --jobs 0 runs them in this one, which spares the
     # ~10 s start-up of a worker importing torch, MuJoCo and scikit-learn (the tests' tiny grids; a debugger).
     pool = mp.get_context("spawn").Pool(args.jobs, maxtasksperchild=1) if args.jobs else contextlib.nullcontext()
+    # A stop (kill, a batch system's SIGTERM) leaves the `with pool` block as an exception does, which terminates the
+    # workers: without this they would train on, orphaned, writing the checkpoints that the next call resumes.
+    signal.signal(signal.SIGTERM, _exit_on_signal)
     with pool:
         each = pool.imap_unordered if args.jobs else map
         builds = [(t, b, str(d), args, None) for (t, b), d in datasets.items()]
@@ -657,6 +661,10 @@ def main(argv: list[str] | None = None) -> None:
     seconds = meta["seconds"]
     report(rows, args)
     print(f"\n{len(rows)} rows in {seconds / 60:.1f} min -> {path}, {args.figure}")
+
+
+def _exit_on_signal(signum: int, frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 def call_meta(args: argparse.Namespace, rows: list[dict], start: float, data_seconds: float, policies: dict,

@@ -295,3 +295,46 @@ def test_each_finished_run_is_stored_at_once_and_skip_stored_continues_the_grid_
     calls.clear()
     repr_benchmark.main(argv)
     assert calls == ["none", "btrl"]
+
+
+def _running(pid: int) -> bool:
+    """Whether process `pid` exists and is not a zombie (one that has exited but is not yet reaped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.slow
+def test_a_stopped_benchmark_takes_its_workers_with_it_and_leaves_their_checkpoint(rendered, tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    from cli import ROOT, cli_env
+
+    shutil.copytree(rendered, tmp_path / "data")
+    proc = subprocess.Popen([sys.executable, "benchmarks/bench_repr.py", "--quick", "--tasks", "cartpole_swingup",
+                             "--backgrounds", "builtin", "--variants", "none", "--controls", "--updates", "100000",
+                             "--checkpoint-every", "1", "--jobs", "1", "--cache", str(tmp_path / "data"),
+                             "--out", str(tmp_path / "repr.json"), "--figure", str(tmp_path / "repr.png")],
+                            cwd=ROOT, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoints = tmp_path / "data" / "checkpoints"
+    try:
+        deadline = time.monotonic() + 120
+        while not (checkpoints.is_dir() and list(checkpoints.glob("*.pt"))):  # a worker is training
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        children = {int(c) for task in Path(f"/proc/{proc.pid}/task").iterdir()
+                    for c in (task / "children").read_text().split()}
+        assert children  # the pool's worker (and multiprocessing's resource tracker)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 30
+        while (alive := {pid for pid in children if _running(pid)}):
+            assert time.monotonic() < deadline, f"workers {alive} outlived the benchmark"
+            time.sleep(0.2)
+    finally:
+        proc.kill()
+    (checkpoint,) = checkpoints.glob("*.pt")
+    assert torch.load(checkpoint, weights_only=False)["losses"]  # what the next call resumes from
