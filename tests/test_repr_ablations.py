@@ -68,6 +68,9 @@ def _ablation_rows() -> list[dict]:
                  _row("btrl_r100", ["objective=btrl", "model.reward_scale=100"], seed, 0.9),
                  _row("btrl_r2", ["objective=btrl_r2"], seed, 0.9),
                  _row("btrl_w0.1", ["objective=btrl", "objective.weight=0.1"], seed, 0.9, updates=500)]
+    # leakage (the background probe) of the default and of none, for one seed each
+    rows += [dict(_row("btrl", ["objective=btrl"], 0, 0.2), target="background"),
+             dict(_row("none", ["objective=none"], 0, 0.6), target="background")]
     return rows + [_row("actions@15", [], 0, 0.69, updates=0)]
 
 
@@ -122,8 +125,9 @@ def test_ablation_points_table_and_figure_from_rows(tmp_path):
     assert twice["cheetah_run", "builtin", 1.0, "random"]["weight"][0][4] == 2
     text = ablation_table(rows, 2000)
     assert ("| weight | 0.001 | cheetah_run | builtin | 1 | random | 0.35 (0.30–0.40) | 2 | 0.25 "
-            "| best 0.001, collapse above 1 |") in text
-    assert "| lambd | 0.1 | cheetah_run | builtin | 1 | random | 0.25 (0.20–0.30) | 2 | 0.25 |  |" in text
+            "| 0.69 (`actions@15`) | 0.20 | 0.60 | best 0.001, collapse above 1 |") in text
+    assert ("| lambd | 0.1 | cheetah_run | builtin | 1 | random | 0.25 (0.20–0.30) | 2 | 0.25 "
+            "| 0.69 (`actions@15`) | – | 0.60 |  |") in text  # no leakage probed for that value
     path = tmp_path / "ablation.png"
     plot_ablations(rows, path, 2000)
     assert path.stat().st_size > 20_000
@@ -151,8 +155,8 @@ def test_an_ablation_at_a_reward_scale_on_a_policy_dataset_has_its_own_setting_f
     assert ablation_floor(rows, ("cartpole_swingup", "builtin", 100.0, "random"), 2000) == pytest.approx(0.01)
     assert ablation_floor(rows, ("cartpole_swingup", "builtin", 10.0, "random"), 2000) is None
     text = ablation_table(rows, 2000)
-    assert ("| weight | 0.1 | cartpole_swingup | builtin | 100 | policy:run_a | 0.20 (0.20–0.20) | 2 | 0.45 |  |"
-            in text)
+    assert ("| weight | 0.1 | cartpole_swingup | builtin | 100 | policy:run_a | 0.20 (0.20–0.20) | 2 | 0.45 "
+            "| 0.35 (`actions@50`) | – | – |  |" in text)
     # the ablation rows stay out of the main tables; plain btrl_r100 stays in
     res = {"representation": {"rows": rows}, "learn_check": {"rows": {}, "runs": []}}
     shown = {r["variant"] for r in report._repr_rows(res, "2000", data="policy:run_a")}

@@ -379,22 +379,44 @@ def _setting_title(setting: AblationSetting) -> str:
     return f"{task}, {shown}{reward}\nepisodes of {episodes}"
 
 
+def _ablation_mean(rows: list[dict], setting: AblationSetting, key: str, value: float, updates: int, target: str
+                   ) -> float | None:
+    """Mean over seeds of `target` R² at one ablation point (a seed probed under two labels counts once), or None."""
+    by_seed: dict[int, list[float]] = {}
+    for r in rows:
+        if (r.get("updates") == updates and r["target"] == target and r.get("r2_mean") is not None
+                and (r["task"], r["background"], reward_scale_of(r), data_of(r)) == setting
+                and ablation_value(r, key) == value):
+            by_seed.setdefault(r["seed"], []).append(r["r2_mean"])
+    return float(np.mean([np.mean(v) for v in by_seed.values()])) if by_seed else None
+
+
 def ablation_table(rows: list[dict], updates: int) -> str:
-    """The ablations' state R² per key x value x setting, with `none`'s in the same setting beside it."""
+    """The ablations' state R² per key x value x setting, with `none`'s in the same setting beside it, the best
+    action-history control on the same data (what the actions alone predict), and the background leakage of both."""
     points = ablation_points(rows, updates)
+    controls = best_controls(rows)
     lines = ["| ablation | value | task | background | reward scale | probe data | state R² | seeds | `none` "
-             "| report |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| best actions@W | leakage R² | `none` leakage | report |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def number(x: float | None) -> str:
+        return "–" if x is None else f"{x:.2f}"
+
     for setting, keys in points.items():
         task, background, scale, data = setting
         floor = ablation_floor(rows, setting, updates)
+        floor_leakage = ablation_floor(rows, setting, updates, target="background")
+        control = controls.get((task, background, data))
+        control_cell = "–" if control is None else f"{control[1]:.2f} (`{control[0]}`)"
         for key, values in keys.items():
             best, claim = REPORT_ABLATIONS[key]
             for value, mean, low, high, n in values:
                 mark = claim.removeprefix("report: ") if value == best else ""
+                leaked = _ablation_mean(rows, setting, key, value, updates, "background")
                 lines.append(f"| {key} | {value:g} | {task} | {background} | {scale:g} | {data} "
-                             f"| {mean:.2f} ({low:.2f}–{high:.2f}) | {n} "
-                             f"| {'–' if floor is None else f'{floor:.2f}'} | {mark} |")
+                             f"| {mean:.2f} ({low:.2f}–{high:.2f}) | {n} | {number(floor)} | {control_cell} "
+                             f"| {number(leaked)} | {number(floor_leakage)} | {mark} |")
     return "\n".join(lines)
 
 
