@@ -34,7 +34,8 @@ row of the same count. Figure per task x background: <figure>_curves_<task>_<bac
 
 A long run survives a stop: every `--checkpoint-every` updates (250) it saves its model, optimiser, RNG streams and
 the rows probed so far under <cache>/checkpoints/, and the same call made again continues each unfinished run from
-its last checkpoint with the updates it would have made anyway (finished runs are skipped via the partial file).
+its last checkpoint with the updates it would have made anyway (finished runs are skipped via the partial file, and
+with `--skip-stored` via the results file, which gets each run's rows as it finishes).
 
 Probe datasets (`data` in the rows): `random`, the held random actions above, and with `--policy-run RUN_DIR`
 (a trained run of the task, e.g. experiment=cpu_best) `policy:<run name>`: probe-train and probe-test episodes
@@ -63,6 +64,7 @@ import os
 import signal
 import sys
 import time
+import types
 from collections.abc import Callable
 from pathlib import Path
 
@@ -94,16 +96,27 @@ def REPR_KEY(row: dict) -> tuple:
             row.get("data", "random"))
 
 
+# The dataset settings of every row made before rows named theirs (`dataset`): all were made at the defaults.
+DEFAULT_DATASET = "ep1000_20x6"
+
+
+def dataset_settings(args: argparse.Namespace) -> str:
+    """The random dataset's size, as its cache folder and its rows' `dataset` name it: env steps per episode,
+    world-model episodes x probe episodes."""
+    return f"ep{args.episode_length}_{args.wm_episodes}x{args.probe_episodes}"
+
+
 def _probe_key(row: dict) -> tuple:
-    """What identifies one probe of one training run (a row of the partial file)."""
+    """What identifies one probe of one training run (a row of the partial or the results file)."""
     return (row["variant"], tuple(row["overrides"]), row["task"], row["background"], row["seed"],
-            row.get("run_updates", row["updates"]), row["updates"], row.get("data", "random"))
+            row.get("run_updates", row["updates"]), row["updates"], row.get("data", "random"),
+            row.get("dataset", DEFAULT_DATASET))
 
 
 def _job_keys(job: tuple) -> set[tuple]:
     """The probes a job makes: one per update count in its probe_at and probe dataset."""
     label, overrides, task, background, seed, _, probe_sets, args = job
-    return {(label, tuple(overrides), task, background, seed, max(args.probe_at), n, data)
+    return {(label, tuple(overrides), task, background, seed, max(args.probe_at), n, data, dataset_settings(args))
             for n in args.probe_at for data, _ in probe_sets}
 
 
@@ -206,7 +219,7 @@ def compose(overrides: list[str]):
 # --------------------------------------------------------------------------------------------- datasets
 def dataset_dir(cache: Path, task: str, background: str, args: argparse.Namespace) -> Path:
     """The random-action dataset of a task x background: `wm`, `probe_train`, `probe_test`."""
-    return cache / f"{task}_{background}_ep{args.episode_length}_{args.wm_episodes}x{args.probe_episodes}"
+    return cache / f"{task}_{background}_{dataset_settings(args)}"
 
 
 def policy_of(run_dir: str | Path) -> dict:
@@ -459,7 +472,7 @@ def run_one(job: tuple) -> list[dict]:
                 state["rows"].append(_row(label, overrides, task, background, seed, data, target, r, updates=n,
                                           run_updates=run_updates, final_loss=float(np.mean(losses[-20:])),
                                           train_seconds=train_seconds, probe_seconds=probe_seconds / len(results),
-                                          loss_terms=loss_terms))
+                                          loss_terms=loss_terms, dataset=dataset_settings(args)))
             print(f"  {label:<14} {task:<17} {background:<8} seed {seed} {data} @ {n}: "
                   + "  ".join(f"{target} {r['r2_mean']:.2f}" for target, r in by_target.items()
                               if r["r2_mean"] is not None) + f"  ({train_seconds:.0f} s train)", flush=True)
@@ -527,7 +540,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="the study's results file (rows are merged into it)")
     parser.add_argument("--figure", type=Path, default=FIGURE)
     parser.add_argument("--report-only", action="store_true",
-                        help="write the report from the runs already in the partial file; train nothing")
+                        help="write the report from the runs already in the partial file (and with --skip-stored the "
+                             "results file); train nothing")
     parser.add_argument("--controls", nargs="*", type=int, default=list(DEFAULT_CONTROLS),
                         help="action-history windows W: the model-free control rows actions@W (default 15 50; "
                              "--controls alone: none)")
@@ -596,7 +610,8 @@ def policies_by_task(args: argparse.Namespace) -> dict[str, dict]:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     start = time.perf_counter()
-    args.started = time.strftime("%Y-%m-%d %H:%M:%S")  # names this call's entry in meta.runs
+    args.started = time.strftime("%Y-%m-%d %H:%M:%S")
+    args.call = f"{args.started} pid {os.getpid()}"  # names this call's entry in meta.runs
     datasets = {(t, b): dataset_dir(args.cache, t, b, args) for t in args.tasks for b in args.backgrounds}
     policies = policies_by_task(args)
     # Per task x background, the probe datasets: (data, folder), the random one first.
@@ -613,7 +628,16 @@ def main(argv: list[str] | None = None) -> None:
     pool = mp.get_context("spawn").Pool(args.jobs, maxtasksperchild=1) if args.jobs else contextlib.nullcontext()
     # A stop (kill, a batch system's SIGTERM) leaves the `with pool` block as an exception does, which terminates the
     # workers: without this they would train on, orphaned, writing the checkpoints that the next call resumes.
-    signal.signal(signal.SIGTERM, _exit_on_signal)
+    previous_handler = signal.signal(signal.SIGTERM, _exit_on_signal)
+    try:
+        _train_grid(args, pool, start, datasets, probe_sets, variants, policies)
+    finally:
+        signal.signal(signal.SIGTERM, previous_handler)
+
+
+def _train_grid(args: argparse.Namespace, pool, start: float, datasets: dict, probe_sets: dict, variants: list,
+                policies: dict) -> None:
+    """main's work once the grid is known: the datasets, the runs (in `pool`), the results file, the report."""
     with pool:
         each = pool.imap_unordered if args.jobs else map
         builds = [(t, b, str(d), args, None) for (t, b), d in datasets.items()]
@@ -641,7 +665,9 @@ def main(argv: list[str] | None = None) -> None:
               + ")", flush=True)
         wanted = set().union(*(_job_keys(job) for job in jobs))
         rows = [r for r in rows if _probe_key(r) in wanted]
-        rows += [r for r in stored if _probe_key(r) in wanted - have]
+        # The results file's rows of the runs skipped for them; a run made again replaces its rows there.
+        skipped_for_stored = set().union(*map(_job_keys, from_stored))
+        rows += [r for r in stored if _probe_key(r) in skipped_for_stored]
         if args.report_only:  # what the partial file has, without training the rest
             todo = []
         with partial.open("a") as log:
@@ -654,6 +680,7 @@ def main(argv: list[str] | None = None) -> None:
     for (task, background), sets in probe_sets.items() if args.controls else ():
         for data, folder in sets:
             rows += control_rows(task, background, Path(folder), args.controls, data)
+    rows = list({REPR_KEY(r): r for r in rows}.values())  # a probe once, its latest row (a partial file run twice)
     meta = call_meta(args, rows, start, data_seconds, policies, probe_sets, finished=True)
     path = store(args, rows, meta)
     if not args.report_only:  # every run is in the results file now
@@ -663,7 +690,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\n{len(rows)} rows in {seconds / 60:.1f} min -> {path}, {args.figure}")
 
 
-def _exit_on_signal(signum: int, frame) -> None:
+def _exit_on_signal(signum: int, frame: types.FrameType | None) -> None:
+    """SIGTERM as an exception, so that `with pool` terminates the workers on the way out (exit status 128 + 15)."""
+    signal.signal(signum, signal.SIG_IGN)  # a second one must not cut the workers' termination short
     raise SystemExit(128 + signum)
 
 
@@ -675,7 +704,7 @@ def call_meta(args: argparse.Namespace, rows: list[dict], start: float, data_sec
             "updates": args.updates, "probe_at": args.probe_at, "wm_episodes": args.wm_episodes,
             "probe_episodes": args.probe_episodes, "episode_length": args.episode_length,
             "cpu_count": os.cpu_count(), "date": args.started, "variants": sorted({r["variant"] for r in rows}),
-            "controls": list(args.controls), "finished": finished,
+            "controls": list(args.controls), "call": args.call, "finished": finished,
             "policies": [_policy_meta(policies[t], probe_sets[t, b][1][1], b) for t, b in probe_sets if t in policies]}
 
 
@@ -687,8 +716,9 @@ def store(args: argparse.Namespace, rows: list[dict], meta: dict) -> Path:
     path = results.merge_rows(args.out.stem, rows, key=REPR_KEY, directory=args.out.parent, header=header)
     data = results.load(args.out.stem, args.out.parent)
     runs = data["meta"].setdefault("runs", [])
-    if runs and runs[-1].get("date") == meta["date"] and runs[-1].get("finished") is False:
-        runs[-1] = meta
+    mine = [i for i, run in enumerate(runs) if run.get("call") == meta["call"]]
+    if mine:
+        runs[mine[-1]] = meta
     else:
         runs.append(meta)
     results.save(args.out.stem, data, args.out.parent)

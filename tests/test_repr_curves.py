@@ -289,6 +289,12 @@ def test_each_finished_run_is_stored_at_once_and_skip_stored_continues_the_grid_
     assert [r for r in data["rows"] if r["variant"] == "none"] == first  # the stored rows, not new ones
     assert [(m["finished"], m["variants"]) for m in data["meta"]["runs"]] == [(False, ["none"]),
                                                                             (True, ["btrl", "none"])]
+    # A run the file holds only some probes of (here its count 3, not 2) is made again, and each probe is stored once.
+    calls.clear()
+    repr_benchmark.main([*argv, "--skip-stored", "--probe-at", "2", "3"])
+    assert calls == ["none", "btrl"]
+    keys = [repr_benchmark.REPR_KEY(r) for r in json.loads(out.read_text())["rows"]]
+    assert len(keys) == len(set(keys)) and {k[5] for k in keys} == {2, 3}
     # Without the flag the results file is not read: the same call trains both again.
     shutil.rmtree(tmp_path / "data")
     shutil.copytree(rendered, tmp_path / "data")
@@ -307,6 +313,7 @@ def _running(pid: int) -> bool:
 
 @pytest.mark.slow
 def test_a_stopped_benchmark_takes_its_workers_with_it_and_leaves_their_checkpoint(rendered, tmp_path):
+    import os
     import signal
     import subprocess
     import time
@@ -319,14 +326,14 @@ def test_a_stopped_benchmark_takes_its_workers_with_it_and_leaves_their_checkpoi
                              "--checkpoint-every", "1", "--jobs", "1", "--cache", str(tmp_path / "data"),
                              "--out", str(tmp_path / "repr.json"), "--figure", str(tmp_path / "repr.png")],
                             cwd=ROOT, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    checkpoints = tmp_path / "data" / "checkpoints"
+    checkpoints, children = tmp_path / "data" / "checkpoints", set()
     try:
         deadline = time.monotonic() + 120
         while not (checkpoints.is_dir() and list(checkpoints.glob("*.pt"))):  # a worker is training
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.2)
-        children = {int(c) for task in Path(f"/proc/{proc.pid}/task").iterdir()
-                    for c in (task / "children").read_text().split()}
+        children |= {int(c) for task in Path(f"/proc/{proc.pid}/task").iterdir()
+                     for c in (task / "children").read_text().split()}
         assert children  # the pool's worker (and multiprocessing's resource tracker)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 128 + signal.SIGTERM
@@ -336,5 +343,8 @@ def test_a_stopped_benchmark_takes_its_workers_with_it_and_leaves_their_checkpoi
             time.sleep(0.2)
     finally:
         proc.kill()
+        for pid in children:  # what a broken stop would leave training
+            if _running(pid):
+                os.kill(pid, signal.SIGKILL)
     (checkpoint,) = checkpoints.glob("*.pt")
     assert torch.load(checkpoint, weights_only=False)["losses"]  # what the next call resumes from

@@ -311,8 +311,8 @@ def table_representation(res: Results, updates: str = "500", variants: str = "",
 
 def table_representation_ablation(res: Results, updates: str = "2000") -> str:
     """The report's BTRL ablations read on the latent: state R² per key x value x task x background x reward scale
-    x probe dataset at an update count, `none` of the same setting beside it, the report's finding on its best
-    value."""
+    x probe dataset at an update count, `none` of the same setting beside it, the best action control on the same
+    data, the leakage of both, the report's finding on its best value."""
     return representation.ablation_table(res["representation"]["rows"], int(updates))
 
 

@@ -56,7 +56,10 @@ def save(name: str, data: Mapping[str, Any], directory: str | Path | None = None
     """Write `results/<name>.json` in the one layout every study file has."""
     path = results_dir(directory) / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(dumps(data))
+    # Whole or not at all: a study file is rewritten after every run of a long benchmark, which a kill may cut short.
+    part = path.with_name(f".{path.name}.tmp")
+    part.write_text(dumps(data))
+    part.replace(path)
     return path
 
 
