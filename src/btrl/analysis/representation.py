@@ -423,14 +423,15 @@ def ablation_table(rows: list[dict], updates: int) -> str:
 def plot_ablations(rows: list[dict], path: Path, updates: int) -> None:
     """State R² at `updates` against each ablation key's value (a row of panels per task x background x reward
     scale x probe dataset): mean over seeds with min–max whiskers, `none` in the same setting as the floor, the
-    best action control as a grey line, the report's best value as a vertical line labelled with what the report
-    found by returns."""
+    background leakage of both (orange), the best action control as a grey line, the report's best value as a
+    vertical line labelled with what the report found by returns; one legend below the panels."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     points = ablation_points(rows, updates)
+    leakage = ablation_points(rows, updates, target="background")
     if not points:
         raise ValueError(f"no ablation rows (objective=btrl with one of {', '.join(REPORT_ABLATIONS)} changed) at "
                          f"{updates} updates")
@@ -454,19 +455,34 @@ def plot_ablations(rows: list[dict], path: Path, updates: int) -> None:
                 ax.text(0.5, 0.5, "not measured", ha="center", va="center", transform=ax.transAxes, color="gray")
             if floor is not None:
                 ax.axhline(floor, color="black", ls="--", lw=1.2, label="none (floor)")
+            # Leakage beside the state: does a value that reads less of the agent keep more of the footage?
+            leaked = leakage.get(setting, {}).get(key)
+            if leaked:
+                ax.plot([v for v, *_ in leaked], [m for _, m, *_ in leaked], marker="s", ms=4, ls=":",
+                        color="tab:orange", label="btrl leakage (background R²)")
+            floor_leakage = ablation_floor(rows, setting, updates, target="background")
+            if floor_leakage is not None:
+                ax.axhline(floor_leakage, color="tab:orange", ls="--", lw=0.8, label="none leakage")
             control = controls.get((task, background, data))
             if control:
                 ax.axhline(control[1], color="tab:gray", ls=":", lw=1.2, label=f"{control[0]} (no model)")
-            ax.axvline(best, color="tab:red", lw=1, alpha=0.6, label=claim)
+            ax.axvline(best, color="tab:red", lw=1, alpha=0.6)
+            ax.text(best, 0.97, f" {claim}", transform=ax.get_xaxis_transform(), fontsize=7, color="tab:red",
+                    va="top", ha="left" if best <= min([v for v, *_ in by_key.get(key, [])] or [best]) else "right")
             ax.axhline(0, color="k", lw=0.5)
             ax.set_ylim(-0.2, 1.0)
             ax.set_xlabel(ABLATION_TITLES[key])
-            ax.set_ylabel("state R² (posterior)")
+            ax.set_ylabel("R² (posterior)")
             ax.set_title(_setting_title(setting), fontsize=8)
-            ax.legend(fontsize=7, loc="upper right")
+    # One legend for every panel, below them, so that no panel's points hide behind it.
+    entries: dict[str, object] = {}
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(label, handle)
+    fig.legend(list(entries.values()), list(entries), loc="lower center", ncol=min(len(entries), 6), fontsize=7)
     fig.suptitle(f"The report's BTRL ablations read on the latent at {updates} updates "
                  "(mean over seeds, whiskers: min–max)", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.35 / (3.4 * len(points)), 1, 1))  # room for the legend
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
     plt.close(fig)
