@@ -63,7 +63,7 @@ preview:
 	$(VENV)/bin/btrl-preview --out docs/figures/observations.png
 
 # Every results table in README.md and docs/*.md and every figure they show, from results/ (FIGURES=<dir>
-# draws the figures elsewhere; `btrl-report --check` only compares the tables).
+# draws the figures elsewhere; `btrl-report --check` compares the tables and the figures' stamps, drawing nothing).
 FIGURES ?= docs/figures
 figures:
 	$(VENV)/bin/btrl-report --figures $(FIGURES)

@@ -23,7 +23,7 @@ def run_report(*args: str) -> subprocess.CompletedProcess:
 def test_every_table_in_the_pages_matches_the_results():
     proc = run_report("--check")
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "all tables match" in proc.stdout
+    assert "all tables match" in proc.stdout and "all figures match" in proc.stdout
     # The pages do hold generated tables: the README's two and the docs' results.
     pages = {p.name: p.read_text() for p in report.pages(ROOT)}
     assert "<!-- table: presets -->" in pages["README.md"] and "<!-- table: headline -->" in pages["README.md"]
@@ -93,6 +93,39 @@ def test_make_figures_draws_every_figure_the_pages_show_into_a_fresh_folder(tmp_
     assert "tables rewritten" not in proc.stdout
     refused = run_report("--no-figures", "--no-tables")
     assert refused.returncode == 2 and "nothing to do" in refused.stderr
+
+
+def test_a_figure_is_stamped_with_its_data_and_check_names_one_drawn_from_older_results(tmp_path):
+    from PIL import Image
+
+    page = "# t\n\n![curves](figures/learn_check_v3_best_clean.png)\n"
+    root = make_project(tmp_path, page)
+    figure = root / "docs" / "figures" / "learn_check_v3_best_clean.png"
+    assert report.check_figures(root, report.Results(root / "results")) == [
+        "docs/figures/learn_check_v3_best_clean.png: missing"]
+    assert report.main(["--root", str(root), "--no-tables"]) == 0
+    # the stamp names what the figure read (its runs, the random baseline it is drawn against), nothing else
+    res = report.Results(root / "results")
+    assert report.png_stamp(figure) == {"learn_check": res.digest("learn_check"),
+                                        "random_baseline": res.digest("random_baseline")}
+    assert Image.open(figure).size[0] > 100  # still a PNG any reader opens
+    assert report.check_figures(root, res) == []
+    # another study's change leaves it alone; a change to its own data makes it stale, until it is drawn again
+    results.save("representation", {**results.load("representation", root / "results"), "x": 1}, root / "results")
+    assert report.check_figures(root, report.Results(root / "results")) == []
+    data = results.load("learn_check", root / "results")
+    data["runs"][0]["evals"][-1] += 1.0
+    results.save("learn_check", data, root / "results")
+    assert report.check_figures(root, report.Results(root / "results")) == [
+        "docs/figures/learn_check_v3_best_clean.png: drawn from an older results/learn_check.json"]
+    proc = python("-m", "btrl.analysis.report", "--check", "--root", root)
+    assert proc.returncode == 1 and "1 figure(s) differ" in proc.stdout
+    assert report.main(["--root", str(root), "--no-tables"]) == 0
+    assert report.check_figures(root, report.Results(root / "results")) == []
+    # a figure that btrl-report did not draw has no record of its data
+    Image.new("RGB", (8, 8)).save(figure)
+    assert report.check_figures(root, report.Results(root / "results")) == [
+        "docs/figures/learn_check_v3_best_clean.png: no stamp (not drawn by btrl-report)"]
 
 
 def test_results_files_keep_one_layout_and_merge_by_key(tmp_path):

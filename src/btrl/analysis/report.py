@@ -16,8 +16,12 @@ update count, the observations of the six tasks).
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import re
+import struct
 import sys
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -34,13 +38,21 @@ FIGURE_REF = re.compile(r"figures/(?P<name>[A-Za-z0-9_.\-]+\.png)")
 
 # --------------------------------------------------------------------------------------------- data
 class Results:
-    """The results folder, each study file read once."""
+    """The results folder, each study file read once; `read` collects the names of the studies asked for (a figure's
+    stamp names those it was drawn from)."""
 
     def __init__(self, directory: str | Path | None = None) -> None:
         self.directory = results_io.results_dir(directory)
         self._studies: dict[str, dict] = {}
+        self.read: set[str] = set()
+
+    def digest(self, name: str) -> str | None:
+        """What a study file holds, in 16 hex digits (None: there is no such file)."""
+        path = self.directory / f"{name}.json"
+        return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.exists() else None
 
     def __getitem__(self, name: str) -> dict:
+        self.read.add(name)
         if name not in self._studies:
             self._studies[name] = results_io.load(name, self.directory)
         return self._studies[name]
@@ -680,8 +692,8 @@ def figure_maker(name: str, res: Results) -> Callable[[Path], None]:
     representation_<updates>.png, representation_curves_<task>_<background>.png (R² against updates),
     representation_ablation_<updates>.png (the report's BTRL ablations on the latent), observations.png."""
     stem = name.removesuffix(".png")
-    rows = res["learn_check"]["rows"]
     if stem.startswith("learn_check_"):
+        rows = res["learn_check"]["rows"]
         row, finals = stem.removeprefix("learn_check_"), False
         if row.endswith("_finals"):
             row, finals = row.removesuffix("_finals"), True
@@ -717,6 +729,48 @@ def figure_maker(name: str, res: Results) -> Callable[[Path], None]:
                      "observations.png)")
 
 
+# A figure's stamp: a PNG text chunk naming the results files it was drawn from and a digest of each, so that
+# `--check` can tell a figure older than its data without drawing it again.
+STAMP_KEY = b"btrl-report"
+
+
+def stamp_png(path: Path, studies: dict[str, str | None]) -> None:
+    """Write `studies` (study name -> Results.digest) into the PNG at `path` as a tEXt chunk before its end."""
+    data = path.read_bytes()
+    text = STAMP_KEY + b"\0" + json.dumps(studies, sort_keys=True).encode()
+    chunk = struct.pack(">I", len(text)) + b"tEXt" + text + struct.pack(">I", zlib.crc32(b"tEXt" + text))
+    end = data.rindex(b"IEND") - 4  # the IEND chunk starts with its 4-byte length
+    path.write_bytes(data[:end] + chunk + data[end:])
+
+
+def png_stamp(path: Path) -> dict[str, str | None] | None:
+    """The studies a figure was drawn from, as stamp_png wrote them, or None for a figure with no stamp."""
+    data = path.read_bytes()
+    pos = 8  # after the PNG signature
+    while pos + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        body = data[pos + 8:pos + 8 + length]
+        if kind == b"tEXt" and body.startswith(STAMP_KEY + b"\0"):
+            return json.loads(body[len(STAMP_KEY) + 1:])
+        pos += 12 + length
+    return None
+
+
+def check_figures(root: Path, res: Results) -> list[str]:
+    """Figures the pages show that are missing, unstamped, or drawn from results files that have changed since."""
+    stale = []
+    for name in shown_figures(pages(root)):
+        path = root / "docs" / "figures" / name
+        stamp = png_stamp(path) if path.exists() else None
+        if not path.exists():
+            stale.append(f"docs/figures/{name}: missing")
+        elif stamp is None:
+            stale.append(f"docs/figures/{name}: no stamp (not drawn by btrl-report)")
+        elif changed := [study for study, digest in stamp.items() if res.digest(study) != digest]:
+            stale.append(f"docs/figures/{name}: drawn from an older {', '.join(f'results/{c}.json' for c in changed)}")
+    return stale
+
+
 def pages(root: Path) -> list[Path]:
     """The pages whose tables and figures are generated: README.md and docs/*.md."""
     return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
@@ -748,8 +802,8 @@ def check(root: Path, res: Results) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="btrl-report", description="Regenerate every results table in README.md "
                                      "and docs/*.md and every figure they show, from results/.")
-    parser.add_argument("--check", action="store_true", help="only compare the pages' tables with the data; "
-                        "exit 1 naming those that differ")
+    parser.add_argument("--check", action="store_true", help="only compare the pages' tables and figures with the "
+                        "data; exit 1 naming those that differ")
     parser.add_argument("--figures", type=Path, default=None, help="folder for the figures (default: docs/figures)")
     parser.add_argument("--no-figures", action="store_true", help="tables only")
     parser.add_argument("--no-tables", action="store_true", help="figures only (the pages are left as they are)")
@@ -760,12 +814,13 @@ def main(argv: list[str] | None = None) -> int:
     root = (args.root or project_root()).resolve()
     res = Results(args.results or root / "results")
     if args.check:
-        stale = check(root, res)
-        for line in stale:
+        stale, figures = check(root, res), check_figures(root, res)
+        for line in stale + figures:
             print(f"btrl-report: differs from the data: {line}")
-        print(f"btrl-report: {'all tables match' if not stale else f'{len(stale)} table(s) differ'} "
+        print(f"btrl-report: {'all tables match' if not stale else f'{len(stale)} table(s) differ'}, "
+              f"{'all figures match' if not figures else f'{len(figures)} figure(s) differ'} "
               "(btrl-report rewrites them)")
-        return 1 if stale else 0
+        return 1 if stale or figures else 0
     if args.no_figures and args.no_tables:
         parser.error("--no-figures and --no-tables together leave nothing to do")
     for path in pages(root) if not args.no_tables else ():
@@ -779,9 +834,15 @@ def main(argv: list[str] | None = None) -> int:
     out = (args.figures or root / "docs" / "figures").resolve()
     out.mkdir(parents=True, exist_ok=True)
     names = args.only if args.only is not None else shown_figures(pages(root))
-    makers = {name: figure_maker(name, res) for name in names}  # every name resolved before anything is drawn
+    makers, reads = {}, {}
+    for name in names:  # every name resolved before anything is drawn
+        res.read.clear()
+        makers[name] = figure_maker(name, res)
+        reads[name] = set(res.read)
     for name, make in makers.items():
+        res.read.clear()
         make(out / name)
+        stamp_png(out / name, {study: res.digest(study) for study in sorted(reads[name] | res.read)})
         print(f"btrl-report: {out / name}")
     return 0
 
