@@ -252,6 +252,24 @@ def test_policy_dataset_is_the_runs_actor_on_clean_frames_recorded_natural(cartp
     assert any(differs)  # the actor on the natural frames would have acted otherwise
 
 
+def test_an_exported_policy_acts_as_its_run_without_the_training_state(cartpole_run, tmp_path):
+    from btrl.restore import export_policy, restore_run
+
+    export = export_policy(cartpole_run, tmp_path / "cartpole_smoke_policy")
+    run, exported = restore_run(cartpole_run), restore_run(export)
+    assert exported.env_step == run.env_step == 400
+    weights = run.agent.state_dict()
+    assert weights.keys() == exported.agent.state_dict().keys()
+    for name, value in exported.agent.state_dict().items():
+        assert torch.equal(value, weights[name]), name
+    size = lambda d: (d / "checkpoints" / "latest.pt").stat().st_size  # noqa: E731
+    assert size(export) < 0.6 * size(cartpole_run)  # no optimiser moments, no RNG streams
+    assert repr_benchmark.policy_of(export)["data"] == "policy:cartpole_smoke_policy"
+    proc = train("experiment=smoke", "objective=cvrl", "task=cartpole_swingup", f"resume={export}",
+                 "trainer.steps=800", check=False)
+    assert proc.returncode != 0 and "exported from run smoke_policy" in proc.stderr, proc.stderr[-2000:]
+
+
 @pytest.mark.slow
 def test_each_finished_run_is_stored_at_once_and_skip_stored_continues_the_grid_on_another_machine(
         rendered, tmp_path, monkeypatch):

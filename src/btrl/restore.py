@@ -77,3 +77,27 @@ def restore_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Rest
     agent.load_state_dict(checkpoint["agent"])
     agent.to(device).eval()
     return RestoredRun(run_dir, cfg, agent, env_kwargs_of(cfg), int(checkpoint["counters"]["env_step"]))
+
+
+def export_policy(run_dir: str | Path, dest: str | Path) -> Path:
+    """A run's agent as a small run directory of its own (config + weights + counters), to act, probe or evaluate.
+
+    The optimisers, RNG streams and episodes stay behind (19 MB -> about a third for `experiment=cpu_best`), so a
+    trained policy can be kept with the results it produced, e.g. the actor of a benchmark's policy dataset.
+    The export cannot resume training: the Trainer refuses it by its `exported_from` key.
+    """
+    from btrl.callbacks import CHECKPOINT_NAME, Checkpoint, load_checkpoint
+
+    run_dir, dest = Path(run_dir), Path(dest)
+    cfg = run_config(run_dir)
+    checkpoint = load_checkpoint(run_dir)
+    if checkpoint is None:
+        raise ConfigError(f"{run_dir} has no readable checkpoint to export")
+    (dest / ".hydra").mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(cfg, dest / ".hydra" / "config.yaml")
+    path = Checkpoint.path(dest, CHECKPOINT_NAME)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    slim = {"agent": checkpoint["agent"], "counters": checkpoint["counters"], "optimizers": {}, "rng": {},
+            "exported_from": run_dir.resolve().name}
+    torch.save(slim, path)
+    return dest

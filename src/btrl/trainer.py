@@ -426,6 +426,9 @@ class Trainer:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore a `state_dict()`."""
+        if "exported_from" in state:  # btrl.restore.export_policy kept the weights only
+            raise ConfigError(f"this checkpoint is a policy exported from run {state['exported_from']}: it has no "
+                              "optimiser or RNG state to resume training from; resume that run instead")
         self.agent.load_state_dict(state["agent"])
         for name, spec in self.optimizers.items():
             spec.optimizer.load_state_dict(state["optimizers"][name])
