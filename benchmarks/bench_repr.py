@@ -91,9 +91,11 @@ ABLATION_LABELS = {"weight": "w", "lambd": "lambda", "proj_dim": "proj"}
 
 
 def REPR_KEY(row: dict) -> tuple:
-    """What identifies a probe row in the results file."""
+    """What identifies a probe row in the results file: the probe and the run's length, so that a curve's run
+    probed at N keeps the row of a run of N updates beside its own (tables and figures pick one:
+    btrl.analysis.representation.one_per_probe)."""
     return (row["variant"], row["task"], row["background"], row["seed"], row["target"], row.get("updates"),
-            row.get("data", "random"))
+            row.get("data", "random"), row.get("run_updates") or row.get("updates"))
 
 
 # The dataset settings of every row made before rows named theirs (`dataset`): all were made at the defaults.

@@ -136,6 +136,27 @@ def test_the_curve_table_has_a_column_per_update_count_seeds_per_count_and_the_c
         report.render_table(res, "representation_curve", " task=cheetah_run")
 
 
+def test_a_probe_held_by_a_point_run_and_a_curves_run_counts_once_in_each_view():
+    from btrl.analysis import report
+    base = dict(task="cartpole_swingup", background="builtin", target="state", data="random", variant="btrl",
+                overrides=["objective=btrl"])
+    point = dict(base, seed=0, updates=500, r2_mean=0.10)  # a run of 500 updates (no run_updates: older rows)
+    curve = [dict(base, seed=0, updates=n, run_updates=2000, r2_mean=v) for n, v in ((500, 0.30), (2000, 0.50))]
+    other_seed = dict(base, seed=1, updates=500, run_updates=2000, r2_mean=0.20)
+    rows = [point, *curve, other_seed]
+    keys = {repr_benchmark.REPR_KEY(r) for r in rows}
+    assert len(keys) == 4  # the results file keeps both runs' probes at 500
+    (at_500,) = [s for s in summarize([r for r in rows if r["updates"] == 500]) if s["target"] == "state"]
+    assert (at_500["seeds"], at_500["mean"]) == (2, pytest.approx(0.15))  # seed 0's point run, seed 1's curve
+    assert curves(rows, "cartpole_swingup", "builtin")["random"]["btrl"] == [
+        (500, pytest.approx(0.25), pytest.approx(0.20), pytest.approx(0.30)), (2000, 0.50, 0.50, 0.50)]
+    table_text = report.render_table({"representation": {"rows": rows}}, "representation_curve", "")
+    assert "| `btrl` | 0.25 (0.20–0.30) | 0.50 | 2, 1 |" in table_text
+    with pytest.raises(ValueError, match="prefer"):
+        from btrl.analysis.representation import one_per_probe
+        one_per_probe(rows, "longest")
+
+
 def test_the_table_keeps_datasets_apart_and_reads_each_against_the_best_action_control():
     rows = [r for r in _synthetic_rows() if r["updates"] in (0, 2000)]
     # the two datasets are never averaged together
@@ -312,7 +333,8 @@ def test_each_finished_run_is_stored_at_once_and_skip_stored_continues_the_grid_
     repr_benchmark.main([*argv, "--skip-stored", "--probe-at", "2", "3"])
     assert calls == ["none", "btrl"]
     keys = [repr_benchmark.REPR_KEY(r) for r in json.loads(out.read_text())["rows"]]
-    assert len(keys) == len(set(keys)) and {k[5] for k in keys} == {2, 3}
+    # Once each: the 3-update runs made again replace their probes at 3 and add those at 2 (their run's length, 3).
+    assert len(keys) == len(set(keys)) and {(k[5], k[7]) for k in keys} == {(2, 3), (3, 3)}
     # Without the flag the results file is not read: the same call trains both again.
     shutil.rmtree(tmp_path / "data")
     shutil.copytree(rendered, tmp_path / "data")

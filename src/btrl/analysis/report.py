@@ -359,10 +359,11 @@ def table_representation_curve(res: Results, task: str = "cartpole_swingup", bac
                                data: str = "random", target: str = "state", scale: str = "") -> str:
     """R² against world-model updates as a table: per variant probed at more than one count (at one reward scale
     if `scale` is given), a column per count, the mean over seeds with its min–max from 2 seeds, and the seeds
-    per count; `none*` first, the rest by name; the action-history controls below, flat (they have no updates)."""
+    per count (each seed's points from its longest run); `none*` first, the rest by name; the action-history
+    controls below, flat (they have no updates)."""
     groups: dict[str, dict[int, list[float]]] = {}
     controls: dict[str, list[float]] = {}
-    for r in res["representation"]["rows"]:
+    for r in representation.one_per_probe(res["representation"]["rows"], "curve"):
         if ((r["task"], r["background"], r["target"], representation.data_of(r)) != (task, background, target, data)
                 or r.get("r2_mean") is None or representation.is_ablation(r)):
             continue

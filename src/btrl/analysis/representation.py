@@ -47,11 +47,32 @@ def is_control(variant: str) -> bool:
     return variant.startswith("actions@")
 
 
+def one_per_probe(rows: list[dict], prefer: str) -> list[dict]:
+    """One row per probe (variant x task x background x seed x target x update count x dataset), in `rows`' order.
+
+    A run of N updates and a longer run probed on its way at N (`--probe-at`, `run_updates`) can both hold a row
+    of the same probe, e.g. from other machines; `prefer` picks: `point` the run that ended at N (the tables of
+    one update count), `curve` the longest run (R² against updates: every point of a curve from one run).
+    """
+    if prefer not in ("point", "curve"):
+        raise ValueError(f"prefer must be 'point' or 'curve', got {prefer!r}")
+    chosen: dict[tuple, tuple[int, int]] = {}  # probe -> (rank, index of its row)
+    for i, r in enumerate(rows):
+        key = (r["variant"], r["task"], r["background"], r.get("seed"), r["target"], r.get("updates"), data_of(r))
+        length = int(r.get("run_updates") or r.get("updates") or 0)
+        rank = -length if prefer == "point" else length
+        if key not in chosen or rank >= chosen[key][0]:  # a tie: the later row, as the results file keeps it
+            chosen[key] = (rank, i)
+    keep = {i for _, i in chosen.values()}
+    return [r for i, r in enumerate(rows) if i in keep]
+
+
 def summarize(rows: list[dict]) -> list[dict]:
     """Mean, min and max of r2_mean over seeds, per variant x task x background x target x dataset (`data`);
-    each entry also has `label`, the variant as tables show it."""
+    each entry also has `label`, the variant as tables show it. A probe held by a point run and a curve's run
+    counts once, the point run's (`one_per_probe`)."""
     groups: dict[tuple, list[float]] = {}
-    for r in rows:
+    for r in one_per_probe(rows, "point"):
         if r["r2_mean"] is not None:
             groups.setdefault((r["variant"], r["task"], r["background"], r["target"], data_of(r)),
                               []).append(r["r2_mean"])
@@ -189,13 +210,14 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def curves(rows: list[dict], task: str, background: str, target: str = "state"
            ) -> dict[str, dict[str, list[tuple[int, float, float, float]]]]:
-    """Per dataset, per variant: [(updates, mean, min, max)] of `target` R² over seeds, by update count.
+    """Per dataset, per variant: [(updates, mean, min, max)] of `target` R² over seeds, by update count, each
+    seed's points from its longest run (`one_per_probe`).
 
     The model-free controls (updates 0) are left out; `controls` has their levels.
     """
     out: dict[str, dict[str, list]] = {}
     groups: dict[tuple[str, str, int], list[float]] = {}
-    for r in rows:
+    for r in one_per_probe(rows, "curve"):
         if ((r["task"], r["background"], r["target"]) == (task, background, target) and r["r2_mean"] is not None
                 and not is_control(r["variant"]) and r.get("updates")):
             groups.setdefault((data_of(r), r["variant"], int(r["updates"])), []).append(r["r2_mean"])
