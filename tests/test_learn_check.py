@@ -139,6 +139,7 @@ def test_dry_run_merges_a_row_into_the_results_and_reproduces_it(tmp_path):
     assert [tuple(line.split(" | ")[1:5:3]) for line in table[2:]] == [
         ("`dreamer_dreamer_v1_none_s0`", "held-out"), ("`dreamer_dreamer_v1_none_s0`", "training"),
         ("`dreamer_dreamer_v3_none_s0`", "held-out"), ("`dreamer_dreamer_v3_none_s0`", "training")]
+    assert [line.split(" | ")[0] != "| " for line in table[2:]] == [True, False, False, False]  # the label once
     def timeless(runs):  # --no-train reads a run's minutes from its metrics, not the subprocess's wall clock
         return [{k: v for k, v in r.items() if k != "train_minutes"} for r in runs]
 

@@ -245,7 +245,8 @@ def _split_of(row: dict) -> str:
 
 
 def table_checkpoint_evals(res: Results, rows: str = "") -> str:
-    """Checkpoints replayed by btrl-eval on fresh episodes: per seed and policy, the mean ± std of the returns."""
+    """Checkpoints replayed by btrl-eval on fresh episodes: per seed and policy, the mean ± std of the returns; a
+    setting's label on its first row only."""
     data = res["checkpoint_evals"]
     names = _split(rows) or list(dict.fromkeys(r["row"] for r in data["rows"]))
     goal = learncheck.GOAL * res.random_mean("none")
@@ -259,13 +260,15 @@ def table_checkpoint_evals(res: Results, rows: str = "") -> str:
              "|---|---|---|---|---|---|---|" + ("---|" if splits else "") + ("---|" if runs else "")]
     labels = res["learn_check"]["rows"]
     for name in names:
-        for r in sorted((r for r in chosen if r["row"] == name),
-                        key=lambda r: (r["seed"], r["run"], r["policy"], _split_of(r) != "eval")):
+        ordered = sorted((r for r in chosen if r["row"] == name),
+                         key=lambda r: (r["seed"], r["run"], r["policy"], _split_of(r) != "eval"))
+        for i, r in enumerate(ordered):
             returns = np.asarray(r["returns"], float)
             videos = ("held-out | " if _split_of(r) == "eval" else "training | ") if splits else ""
             passed = "yes" if returns.mean() >= goal else "no"
             run = f"`{Path(r['run']).name}` | " if runs else ""
-            lines.append(f"| {_row_label(labels[name], name)} | {run}{r['seed']} | {r['policy']} | {videos}"
+            setting = _row_label(labels[name], name) if i == 0 else ""  # a setting's long label once, on its first row
+            lines.append(f"| {setting} | {run}{r['seed']} | {r['policy']} | {videos}"
                          f"{r['env_step'] // 1000}k | {len(returns)} ({r['eval_seed']}) "
                          f"| {_fmt(returns.mean())} ± {_fmt(returns.std())} | {passed} |")
     return "\n".join(lines)
