@@ -293,7 +293,8 @@ def plot_curves(rows: list[dict], path: Path, task: str, background: str) -> dic
         run = d.split(":", 1)[-1]
         shown = "random actions held 1-20 steps" if d == "random" else f"run {run}'s actor, on clean frames"
         reward = "" if reward_scale == 1 else f", reward × {reward_scale:g}"
-        ax.set_title(f"{task}, background {background}{reward}: episodes of {shown}", fontsize=9)
+        # Two lines: a policy dataset's run name made one line wider than its panel, running into the next one's.
+        ax.set_title(f"{task}, background {background}{reward}:\nepisodes of {shown}", fontsize=9)
         ax.legend(fontsize=7, loc="upper left")
     fig.suptitle("Linear probes of the frozen latent during training (mean over seeds, band: min-max)", fontsize=9)
     fig.tight_layout()
