@@ -76,7 +76,7 @@ import numpy as np  # noqa: E402
 
 from btrl.analysis import results  # noqa: E402
 from btrl.analysis.representation import (REPORT_ABLATIONS, ablation_points, ablation_table, coverage,  # noqa: E402
-                                          curves, plot, plot_ablations, plot_curves, table)
+                                          curves, plot, plot_ablations, plot_curves, probe_of, table)
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURE = ROOT / "runs" / "bench_repr" / "representation.png"  # this call's rows; the docs' figure: btrl-report
@@ -94,8 +94,7 @@ def REPR_KEY(row: dict) -> tuple:
     """What identifies a probe row in the results file: the probe and the run's length, so that a curve's run
     probed at N keeps the row of a run of N updates beside its own (tables and figures pick one:
     btrl.analysis.representation.one_per_probe)."""
-    return (row["variant"], row["task"], row["background"], row["seed"], row["target"], row.get("updates"),
-            row.get("data", "random"), row.get("run_updates") or row.get("updates"))
+    return (*probe_of(row), row.get("run_updates") or row.get("updates"))
 
 
 # The dataset settings of every row made before rows named theirs (`dataset`): all were made at the defaults.

@@ -47,6 +47,13 @@ def is_control(variant: str) -> bool:
     return variant.startswith("actions@")
 
 
+def probe_of(row: dict) -> tuple:
+    """Which probe a row measures: variant x task x background x seed x target x update count x dataset. Runs of
+    different lengths can hold the same probe (one_per_probe); the results file keys rows by this and the length."""
+    return (row["variant"], row["task"], row["background"], row.get("seed"), row["target"], row.get("updates"),
+            data_of(row))
+
+
 def one_per_probe(rows: list[dict], prefer: str) -> list[dict]:
     """One row per probe (variant x task x background x seed x target x update count x dataset), in `rows`' order.
 
@@ -58,7 +65,7 @@ def one_per_probe(rows: list[dict], prefer: str) -> list[dict]:
         raise ValueError(f"prefer must be 'point' or 'curve', got {prefer!r}")
     chosen: dict[tuple, tuple[int, int]] = {}  # probe -> (rank, index of its row)
     for i, r in enumerate(rows):
-        key = (r["variant"], r["task"], r["background"], r.get("seed"), r["target"], r.get("updates"), data_of(r))
+        key = probe_of(r)
         length = int(r.get("run_updates") or r.get("updates") or 0)
         rank = -length if prefer == "point" else length
         if key not in chosen or rank >= chosen[key][0]:  # a tie: the later row, as the results file keeps it
